@@ -1,0 +1,253 @@
+"""Batched scenes (obstacles, ground, start, target, arena) and their seeded generators.
+
+A :class:`Scene` is a plain dataclass of tensors with a leading ``n_envs`` dimension; all queries are functions of
+it, so every kernel is testable without an environment. Generators (all distances in metres, world frame, z up,
+ground at z = 0, start near the origin and the target along +x):
+
+- ``cluttered`` (training world): ``n_obstacles`` split evenly into floating spheres (radius 0.4-1.2), tall boxes
+  standing on the ground (half-widths 0.3-0.8, height 2-6, random yaw, tilt up to 15 deg) and vertical cylinders
+  (radius 0.2-0.6, height 4-8), uniform in the ``length`` x ``width`` area between start and target; obstacles
+  closer than ``clearance`` to the start or the target are removed, so the count per env varies ("about 30").
+- ``forest``: vertical cylinders of radius ``tree_radius`` (height 6-10), one per square cell of area ``sparsity``
+  (side sqrt(sparsity)), jittered uniformly inside its cell so that neighbours never overlap; the cells tile a
+  ``length`` x ``width`` area, the start lies 3 m before it and the target 3 m after it.
+- ``corridor``: a 5 m x 40 m corridor (walls and a 4 m ceiling as boxes) with obstacles (boxes or cylinders, up to
+  1.6 m wide) at irregular spacing of 2.5-5 m along it; start at x = 0, target at x = 40.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+from torch import Tensor
+
+from mad.config import ConfigError, check_choice, check_interval, check_range
+from mad.sim.frames import DEG, euler_to_matrix
+from mad.sim.geometry import Boxes, Cylinders, Spheres, ground_sdf
+
+SceneKind = Literal["cluttered", "forest", "corridor"]
+SCENE_KINDS = ("cluttered", "forest", "corridor")
+
+CORRIDOR_LENGTH = 40.0
+CORRIDOR_WIDTH = 5.0
+CORRIDOR_HEIGHT = 4.0
+
+
+@dataclass
+class SceneConfig:
+    kind: SceneKind = "cluttered"
+    n_obstacles: int = 30  # cluttered: total count before clearance removal
+    sparsity: float = 20.0  # forest: area per tree (m^2)
+    tree_radius: tuple[float, float] = (0.35, 0.45)  # forest: uniform range of tree radii (m)
+    length: float = 24.0  # cluttered / forest: extent of the obstacle area along the start->target axis (m)
+    width: float = 12.0  # cluttered / forest: lateral extent of the obstacle area (m)
+    clearance: float = 1.5  # cluttered: free radius around start and target (m)
+    flight_height: tuple[float, float] = (1.0, 3.0)  # start / target height range (m)
+    ceiling: float = 8.0  # arena top for cluttered / forest (m); leaving the arena truncates
+
+    def __post_init__(self) -> None:
+        check_choice("scene.kind", self.kind, SCENE_KINDS)
+        check_range("scene.n_obstacles", self.n_obstacles, 0, 1000)
+        check_range("scene.sparsity", self.sparsity, 2.0, 1000.0)
+        check_interval("scene.tree_radius", self.tree_radius, 0.01, 2.0)
+        check_range("scene.length", self.length, 1.0, 1000.0)
+        check_range("scene.width", self.width, 1.0, 1000.0)
+        check_range("scene.clearance", self.clearance, 0.0, 10.0)
+        check_interval("scene.flight_height", self.flight_height, 0.3, 100.0)
+        check_range("scene.ceiling", self.ceiling, self.flight_height[1] + 0.5, 1000.0)
+        if self.kind == "forest" and math.sqrt(self.sparsity) < 2 * self.tree_radius[1] + 0.2:
+            raise ConfigError(f"scene.sparsity={self.sparsity} is too dense for trees of radius {self.tree_radius[1]}")
+
+
+@dataclass
+class Scene:
+    spheres: Spheres
+    boxes: Boxes
+    cylinders: Cylinders
+    ground_height: Tensor  # [n]
+    start: Tensor  # [n, 3]
+    target: Tensor  # [n, 3]
+    arena_low: Tensor  # [n, 3] leaving [arena_low, arena_high] truncates the episode
+    arena_high: Tensor  # [n, 3]
+
+    @property
+    def n_envs(self) -> int:
+        return self.start.shape[0]
+
+    @property
+    def families(self) -> tuple[Spheres, Boxes, Cylinders]:
+        return self.spheres, self.boxes, self.cylinders
+
+    def take(self, env_ids: Tensor) -> Scene:
+        out = {}
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            out[f.name] = value[env_ids] if isinstance(value, Tensor) else value.take(env_ids)
+        return Scene(**out)
+
+    def put(self, env_ids: Tensor, other: Scene) -> None:
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, Tensor):
+                value[env_ids] = getattr(other, f.name)
+            else:
+                value.put(env_ids, getattr(other, f.name))
+
+    def to(self, device: torch.device | str) -> Scene:
+        return Scene(**{f.name: getattr(self, f.name).to(device) for f in dataclasses.fields(self)})
+
+    def obstacle_sdf(self, points: Tensor) -> Tensor:
+        """Signed distance to every obstacle (not the ground): [n, P, K_total], inf for padding."""
+        return torch.cat([family.sdf(points) for family in self.families], -1)
+
+    def obstacle_nearest(self, points: Tensor) -> Tensor:
+        """Nearest surface point of every obstacle: [n, P, K_total, 3] (padding entries are meaningless)."""
+        return torch.cat([family.nearest(points) for family in self.families], -2)
+
+    @property
+    def obstacle_mask(self) -> Tensor:
+        return torch.cat([family.mask for family in self.families], -1)
+
+    def sdf(self, points: Tensor) -> Tensor:
+        """Signed distance to the nearest solid, obstacles and ground: [n, P]."""
+        distance = ground_sdf(points, self.ground_height)
+        if self.obstacle_mask.shape[1]:
+            distance = torch.minimum(distance, self.obstacle_sdf(points).amin(-1))
+        return distance
+
+    def contains(self, points: Tensor) -> Tensor:
+        """Whether each point [n, P, 3] lies inside a solid (or below the ground): [n, P] bool."""
+        return self.sdf(points) <= 0
+
+
+def generate_scene(cfg: SceneConfig, n: int, generator: torch.Generator, device: torch.device) -> Scene:
+    """Sample ``n`` scenes of ``cfg.kind``; deterministic given the generator state."""
+    sampler = _Sampler(generator, device)
+    if cfg.kind == "cluttered":
+        return _cluttered(cfg, n, sampler)
+    if cfg.kind == "forest":
+        return _forest(cfg, n, sampler)
+    return _corridor(cfg, n, sampler)
+
+
+class _Sampler:
+    def __init__(self, generator: torch.Generator, device: torch.device) -> None:
+        self.generator, self.device = generator, device
+
+    def uniform(self, low: float | Tensor, high: float | Tensor, *shape: int) -> Tensor:
+        return low + (high - low) * torch.rand(*shape, generator=self.generator, device=self.device)
+
+    def zeros(self, *shape: int) -> Tensor:
+        return torch.zeros(*shape, device=self.device)
+
+
+def _empty_spheres(s: _Sampler, n: int) -> Spheres:
+    return Spheres(s.zeros(n, 0, 3), s.zeros(n, 0), s.zeros(n, 0).bool())
+
+
+def _endpoints(cfg: SceneConfig, s: _Sampler, n: int, start_x: float, target_x: float, lateral: float):
+    heights = cfg.flight_height
+    start = torch.stack([s.zeros(n) + start_x, s.uniform(-lateral, lateral, n), s.uniform(*heights, n)], -1)
+    target = torch.stack([s.zeros(n) + target_x, s.uniform(-lateral, lateral, n), s.uniform(*heights, n)], -1)
+    return start, target
+
+
+def _arena(s: _Sampler, n: int, low: tuple[float, float, float], high: tuple[float, float, float]):
+    return (
+        torch.tensor(low, device=s.device).expand(n, 3).clone(),
+        torch.tensor(high, device=s.device).expand(n, 3).clone(),
+    )
+
+
+def _cluttered(cfg: SceneConfig, n: int, s: _Sampler) -> Scene:
+    n_sph = cfg.n_obstacles // 3
+    n_box = (cfg.n_obstacles - n_sph) // 2
+    n_cyl = cfg.n_obstacles - n_sph - n_box
+    half_w = cfg.width / 2
+
+    def xy(k: int) -> Tensor:
+        return torch.stack([s.uniform(2.0, cfg.length - 2.0, n, k), s.uniform(-half_w, half_w, n, k)], -1)
+
+    sph_xy = xy(n_sph)
+    spheres = Spheres(
+        torch.cat([sph_xy, s.uniform(0.5, 4.0, n, n_sph, 1)], -1), s.uniform(0.4, 1.2, n, n_sph), s.zeros(n, n_sph) == 0
+    )
+    box_height = s.uniform(2.0, 6.0, n, n_box)
+    half = torch.stack([s.uniform(0.3, 0.8, n, n_box), s.uniform(0.3, 0.8, n, n_box), box_height / 2], -1)
+    rotation = euler_to_matrix(
+        s.uniform(-15 * DEG, 15 * DEG, n, n_box), s.uniform(-15 * DEG, 15 * DEG, n, n_box), s.uniform(-math.pi, math.pi, n, n_box)
+    )
+    boxes = Boxes(torch.cat([xy(n_box), (box_height / 2)[..., None]], -1), half, rotation, s.zeros(n, n_box) == 0)
+    cyl_z = torch.stack([s.zeros(n, n_cyl), s.uniform(4.0, 8.0, n, n_cyl)], -1)
+    cylinders = Cylinders(xy(n_cyl), s.uniform(0.2, 0.6, n, n_cyl), cyl_z, s.zeros(n, n_cyl) == 0)
+
+    start, target = _endpoints(cfg, s, n, 0.0, cfg.length, min(2.0, half_w))
+    # Remove obstacles that crowd the start or the target: the task must be feasible from the first step.
+    for family in (spheres, boxes, cylinders):
+        if family.count:
+            near = torch.minimum(family.sdf(start[:, None]), family.sdf(target[:, None]))[:, 0]
+            family.mask &= near > cfg.clearance
+    low, high = _arena(s, n, (-5.0, -half_w - 3.0, 0.0), (cfg.length + 5.0, half_w + 3.0, cfg.ceiling))
+    return Scene(spheres, boxes, cylinders, s.zeros(n), start, target, low, high)
+
+
+def forest_cells(cfg: SceneConfig) -> tuple[int, int, float]:
+    """Number of cells along x and y and the cell side for the forest generator."""
+    side = math.sqrt(cfg.sparsity)
+    return max(1, int(cfg.length // side)), max(1, int(cfg.width // side)), side
+
+
+def _forest(cfg: SceneConfig, n: int, s: _Sampler) -> Scene:
+    nx, ny, side = forest_cells(cfg)
+    k = nx * ny
+    ix = torch.arange(nx, device=s.device).repeat_interleave(ny).float()
+    iy = torch.arange(ny, device=s.device).repeat(nx).float()
+    radius = s.uniform(cfg.tree_radius[0], cfg.tree_radius[1], n, k)
+    margin = radius + 0.05  # a tree stays inside its own cell, so neighbours never overlap
+    cell_x = ix * side + s.uniform(margin, side - margin)
+    cell_y = (iy - ny / 2) * side + s.uniform(margin, side - margin)
+    z = torch.stack([s.zeros(n, k), s.uniform(6.0, 10.0, n, k)], -1)
+    cylinders = Cylinders(torch.stack([cell_x, cell_y], -1), radius, z, s.zeros(n, k) == 0)
+    length, half_w = nx * side, ny * side / 2
+    start, target = _endpoints(cfg, s, n, -3.0, length + 3.0, min(2.0, half_w))
+    low, high = _arena(s, n, (-8.0, -half_w - 3.0, 0.0), (length + 8.0, half_w + 3.0, cfg.ceiling))
+    empty_boxes = Boxes(s.zeros(n, 0, 3), s.zeros(n, 0, 3), s.zeros(n, 0, 3, 3), s.zeros(n, 0).bool())
+    return Scene(_empty_spheres(s, n), empty_boxes, cylinders, s.zeros(n), start, target, low, high)
+
+
+def _corridor(cfg: SceneConfig, n: int, s: _Sampler) -> Scene:
+    length, half_w, height = CORRIDOR_LENGTH, CORRIDOR_WIDTH / 2, CORRIDOR_HEIGHT
+    n_slots = int((length - 8.0) / 2.5) + 1  # enough slots for the densest spacing
+    gaps = s.uniform(2.5, 5.0, n, n_slots)
+    along = 4.0 + torch.cumsum(gaps, -1) - gaps[:, :1]
+    present = along < length - 4.0
+    lateral = s.uniform(-half_w + 0.5, half_w - 0.5, n, n_slots)
+    is_box = torch.rand(n, n_slots, generator=s.generator, device=s.device) < 0.5
+    box_half = torch.stack([s.uniform(0.2, 0.8, n, n_slots), s.uniform(0.2, 0.8, n, n_slots), s.zeros(n, n_slots) + height / 2], -1)
+    box_rot = euler_to_matrix(s.zeros(n, n_slots), s.zeros(n, n_slots), s.uniform(-math.pi, math.pi, n, n_slots))
+    box_center = torch.stack([along, lateral, s.zeros(n, n_slots) + height / 2], -1)
+
+    # Fixed structure: two side walls and a ceiling, 0.2 m thick, slightly longer than the corridor.
+    wall_center = torch.tensor([[length / 2, half_w + 0.1, height / 2], [length / 2, -half_w - 0.1, height / 2],
+                                [length / 2, 0.0, height + 0.1]], device=s.device)
+    wall_half = torch.tensor([[length / 2 + 4, 0.1, height / 2 + 0.2], [length / 2 + 4, 0.1, height / 2 + 0.2],
+                              [length / 2 + 4, half_w + 0.2, 0.1]], device=s.device)
+    eye = torch.eye(3, device=s.device)
+    boxes = Boxes(
+        torch.cat([wall_center.expand(n, 3, 3), box_center], 1),
+        torch.cat([wall_half.expand(n, 3, 3), box_half], 1),
+        torch.cat([eye.expand(n, 3, 3, 3), box_rot], 1),
+        torch.cat([torch.ones(n, 3, dtype=torch.bool, device=s.device), present & is_box], 1),
+    )
+    cyl_z = torch.stack([s.zeros(n, n_slots), s.zeros(n, n_slots) + height], -1)
+    cylinders = Cylinders(
+        torch.stack([along, lateral], -1), s.uniform(0.2, 0.4, n, n_slots), cyl_z, present & ~is_box
+    )
+    start = torch.stack([s.zeros(n), s.zeros(n), s.zeros(n) + 1.5], -1)
+    target = torch.stack([s.zeros(n) + length, s.zeros(n), s.zeros(n) + 1.5], -1)
+    low, high = _arena(s, n, (-4.0, -half_w, 0.0), (length + 4.0, half_w, height))
+    return Scene(_empty_spheres(s, n), boxes, cylinders, s.zeros(n), start, target, low, high)
