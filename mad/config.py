@@ -174,7 +174,9 @@ def _merge(base: dict[str, Any], update: dict[str, Any], source: str) -> dict[st
     for key, value in update.items():
         if key not in base:
             raise ConfigError(f"unknown config key {key!r} in {source}; known: {', '.join(sorted(base))}")
-        out[key] = _merge(base[key], value, source) if isinstance(value, dict) and isinstance(base[key], dict) else value
+        out[key] = (
+            _merge(base[key], value, source) if isinstance(value, dict) and isinstance(base[key], dict) else value
+        )
     return out
 
 

@@ -2,8 +2,9 @@
 
 Batched and torch-native: ``reset() -> obs`` and ``step(action) -> (obs, reward, terminated, truncated, info)`` on
 ``[n_envs, ...]`` tensors, with automatic per-env reset (the pre-reset observation is in
-``info["final_observation"]``). Actions are desired thrust accelerations (m/s^2) in the local frame, clipped to
-``env.action_low`` / ``env.action_high``.
+``info["final_observation"]`` and the pre-reset :class:`QuadState` it was rendered from in ``info["final_state"]``;
+``env.state`` after ``step`` already holds the reset state of the envs that finished). Actions are desired thrust
+accelerations (m/s^2) in the local frame, clipped to ``env.action_low`` / ``env.action_high``.
 
 Episode ends: collision (the drone sphere of ``drone_radius`` touches an obstacle or the ground) *terminates*;
 reaching the target (within ``success_radius``, without collision), the time limit, or leaving the arena
@@ -22,7 +23,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from mad.config import ConfigError, check_interval, check_range
-from mad.sim import dynamics
+from mad.sim import dynamics, tensors
 from mad.sim.camera import Camera, CameraConfig
 from mad.sim.dynamics import DynamicsConfig, DynamicsParams, QuadState
 from mad.sim.frames import body_rotation, local_to_world, world_to_local, yaw_rotation
@@ -67,6 +68,7 @@ class NavigationConfig:
     drone_radius: float = 0.2  # collision sphere (m)
     privileged_obstacles: int = 8  # nearest obstacles described in the privileged critic state
     differentiable: bool = False  # keep the autograd graph through steps (SHAC); call env.detach() to cut it
+    compile: bool = False  # torch.compile the camera kernels (same output; compiles once, cached on disk)
 
     def __post_init__(self) -> None:
         check_range("env.n_envs", self.n_envs, 1, 1 << 22)
@@ -140,6 +142,61 @@ def approach_avoid(position: Tensor, velocity: Tensor, scene: Scene) -> tuple[Te
     return r_app.gather(1, k)[:, 0], r_avoid.gather(1, k)[:, 0]
 
 
+def transition(
+    previous: QuadState,
+    action: Tensor,
+    params: DynamicsParams,
+    scene: Scene,
+    max_speed: Tensor,
+    dynamics_cfg: DynamicsConfig,
+    weights: RewardConfig,
+    drone_radius: float,
+    success_radius: float,
+):
+    """One control period: clip and rotate the local command, integrate eq. (1), score eq. (3)-(6).
+
+    Returns (state, reward, reward terms, collided, outside the arena, reached the target).
+    """
+    command_local = dynamics.clip_command(action, params)
+    command = local_to_world(command_local, yaw_rotation(previous.heading))
+    state = dynamics.step(previous, command, params, dynamics_cfg)
+    collided = scene.sdf(state.position[:, None])[:, 0] <= drone_radius
+    reward, terms = navigation_reward(state, previous.thrust, command, collided, scene, max_speed, weights)
+    distance = (state.position - scene.target).detach().norm(dim=-1)
+    outside = ((state.position < scene.arena_low) | (state.position > scene.arena_high)).any(-1)
+    success = (distance <= success_radius) & ~collided
+    return state, reward, terms, collided, outside, success
+
+
+def state_observation(state: QuadState, scene: Scene, max_speed: Tensor, n_obstacles: int) -> tuple[Tensor, Tensor]:
+    """(proprioception [n, 9], privileged critic state [n, 14 + 4 * n_obstacles]).
+
+    Privileged: target offset, velocity, thrust and body z (local frame), v_max, height above ground, then for the
+    ``n_obstacles`` nearest obstacles the local offset to their nearest point (shortened to at most 5 m) and a
+    presence flag (zeros where a scene has fewer obstacles).
+    """
+    frame = yaw_rotation(state.heading)
+    up = body_rotation(state.thrust, state.heading)[:, :, 2]
+    vectors = torch.stack([scene.target - state.position, state.velocity, state.thrust, up], 1)  # [n, 4, 3]
+    height = state.position[:, 2] - scene.ground_height
+    parts = [world_to_local(vectors, frame).flatten(1), max_speed[:, None], height[:, None]]
+    total = scene.obstacle_mask.shape[1]
+    if n_obstacles:
+        m = min(n_obstacles, total)
+        features = torch.zeros(state.position.shape[0], 0, 4, device=state.position.device)
+        if m:
+            sdf = scene.obstacle_sdf(state.position[:, None])[:, 0]
+            closest = torch.topk(-sdf, m, dim=1).indices
+            nearest = scene.obstacle_nearest(state.position[:, None])[:, 0]
+            offsets = nearest.gather(1, closest[..., None].expand(-1, -1, 3)) - state.position[:, None]
+            offsets = world_to_local(offsets, frame)
+            offsets = offsets * torch.clamp(5.0 / safe_norm(offsets, keepdim=True), max=1.0)
+            present = scene.obstacle_mask.gather(1, closest)
+            features = torch.cat([torch.where(present[..., None], offsets, 0.0), present[..., None].float()], -1)
+        parts.append(F.pad(features, (0, 0, 0, n_obstacles - m)).flatten(1))
+    return proprioception(state, scene.target, max_speed), torch.cat(parts, -1)
+
+
 class NavigationEnv:
     """Batched navigation task over :mod:`mad.sim` (see the module docstring for the API)."""
 
@@ -150,13 +207,19 @@ class NavigationEnv:
         self.dt = cfg.dynamics.dt
         self.max_episode_steps = max(1, round(cfg.episode_time / self.dt))
         self.generator = torch.Generator(device=self.device).manual_seed(cfg.seed)
-        self.camera = Camera(cfg.camera, self.device) if cfg.render_depth else None
+        self.camera = Camera(cfg.camera, self.device, compile=cfg.compile) if cfg.render_depth else None
         self.profile: dict[str, float] | None = None  # set to {} to accumulate seconds per phase
+        compiled = torch.compile if cfg.compile else (lambda fn: fn)
+        self._transition = compiled(transition)
+        self._state_observation = compiled(state_observation)
         n = self.n_envs
-        self.scene: Scene = generate_scene(cfg.scene, n, self.generator, self.device)
-        self.params = DynamicsParams.sample(cfg.dynamics, n, self.generator, self.device)
-        self.mount = self._sample_mount(n)
-        self.max_speed = torch.zeros(n, device=self.device)
+        self._pool: EpisodeSpec | None = None  # pre-sampled episodes, drawn in order by resets
+        self._pool_next = 0
+        spec = self._draw_episodes(n)
+        self.scene: Scene = spec.scene
+        self.params: DynamicsParams = spec.params
+        self.mount: Tensor = spec.mount  # [n, 3, 3] body_from_camera
+        self.max_speed: Tensor = spec.max_speed  # [n] desired max speed of eq. (2)
         zeros = torch.zeros(n, 3, device=self.device)
         self.state = QuadState(zeros, zeros, zeros, torch.zeros(n, 2, device=self.device))
         self.episode_step = torch.zeros(n, dtype=torch.long, device=self.device)
@@ -194,7 +257,8 @@ class NavigationEnv:
     def reset(self) -> dict[str, Tensor]:
         """Reset every env (new scenes) and return the first observation."""
         with self._grad_context():
-            self._reset_envs(torch.arange(self.n_envs, device=self.device))
+            spec = self._draw_episodes(self.n_envs)
+            self._install(torch.arange(self.n_envs, device=self.device), spec, self._start_state(spec))
             self.obs = self._observe(self.state, self.scene, self.mount, self.max_speed)
         return self.obs
 
@@ -208,6 +272,8 @@ class NavigationEnv:
 
     def detach(self) -> None:
         """Cut the autograd graph at the current state (differentiable mode)."""
+        if self.obs is None:
+            raise RuntimeError("call env.reset() before env.detach()")
         self.state = self.state.detach()
         self.obs = {key: value.detach() for key, value in self.obs.items()}
 
@@ -246,20 +312,20 @@ class NavigationEnv:
         action = action.to(self.device, torch.float32)
         if not cfg.differentiable:
             action = action.detach()
-        with self._phase("dynamics"):
-            previous = self.state
-            command_local = dynamics.clip_command(action, self.params)
-            command = local_to_world(command_local, yaw_rotation(previous.heading))
-            state = dynamics.step(previous, command, self.params, cfg.dynamics)
-        with self._phase("reward"):
-            clearance = self.scene.sdf(state.position[:, None])[:, 0]
-            collided = clearance <= cfg.drone_radius
-            reward, terms = navigation_reward(
-                state, previous.thrust, command, collided, self.scene, self.max_speed, cfg.reward
+        previous = self.state
+        with self._phase("physics"):
+            state, reward, terms, collided, outside, success = self._transition(
+                previous,
+                action,
+                self.params,
+                self.scene,
+                self.max_speed,
+                cfg.dynamics,
+                cfg.reward,
+                cfg.drone_radius,
+                cfg.success_radius,
             )
-            distance = (state.position - self.scene.target).detach().norm(dim=-1)
-            outside = ((state.position < self.scene.arena_low) | (state.position > self.scene.arena_high)).any(-1)
-            success = (distance <= cfg.success_radius) & ~collided
+        with self._phase("bookkeeping"):
             self.episode_step += 1
             time_out = self.episode_step >= self.max_episode_steps
             terminated = collided
@@ -269,21 +335,29 @@ class NavigationEnv:
             self.peak_speed = torch.maximum(self.peak_speed, speed)
             self.speed_sum += speed
             self.episode_return += reward.detach()
-        self.state = state
-        obs = self._observe(state, self.scene, self.mount, self.max_speed)
-        done = terminated | truncated
-        info: dict = {"reward_terms": terms, "final_observation": obs, "success": success, "collision": collided}
-        done_ids = done.nonzero()[:, 0]
-        if done_ids.numel():
+            self.state = state
+        done_ids = (terminated | truncated).nonzero()[:, 0]
+        info: dict = {"reward_terms": terms, "final_state": state, "success": success, "collision": collided}
+        if done_ids.numel() == 0:
+            obs = self._observe(state, self.scene, self.mount, self.max_speed)
+            info["final_observation"] = obs
+        else:
             info["episode"] = self._episode_record(done_ids, success, collided, time_out, outside)
-            obs = {key: value.clone() for key, value in obs.items()}
-            self._reset_envs(done_ids)
-            fresh = self._observe(
-                self.state.take(done_ids),
-                self.scene.take(done_ids), self.mount[done_ids], self.max_speed[done_ids],
+            n = self.n_envs
+            spec = self._draw_episodes(done_ids.numel())
+            fresh = self._start_state(spec)
+            # One observation pass over the pre-reset batch and the new episodes' first states together.
+            both = self._observe(
+                tensors.cat(state, fresh),
+                tensors.cat(self.scene, spec.scene),
+                torch.cat([self.mount, spec.mount]),
+                torch.cat([self.max_speed, spec.max_speed]),
             )
-            for key, value in fresh.items():
-                obs[key][done_ids] = value
+            info["final_observation"] = {key: value[:n] for key, value in both.items()}
+            obs = {key: value[:n].clone() for key, value in both.items()}
+            for key, value in both.items():
+                obs[key][done_ids] = value[n:]
+            self._install(done_ids, spec, fresh)
         self.obs = obs
         return obs, reward, terminated, truncated, info
 
@@ -297,84 +371,78 @@ class NavigationEnv:
             "time": duration,
             "success": success[ids],
             "collision": collided[ids],
-            "time_out": time_out[ids] & ~success[ids] & ~collided[ids],
+            # exactly one end reason per episode, by precedence: collision, success, out of arena, time out
             "out_of_arena": outside[ids] & ~success[ids] & ~collided[ids],
+            "time_out": time_out[ids] & ~outside[ids] & ~success[ids] & ~collided[ids],
             "path_length": self.path_length[ids].clone(),
             "peak_speed": self.peak_speed[ids].clone(),
             "mean_speed": self.speed_sum[ids] / steps.float(),
             "max_speed": self.max_speed[ids].clone(),
         }
 
-    def _sample_mount(self, n: int) -> Tensor:
-        if self.camera is None:
-            return torch.eye(3, device=self.device).expand(n, 3, 3).clone()
-        return self.camera.sample_mount(n, self.generator)
-
-    def _reset_envs(self, ids: Tensor) -> None:
-        n = ids.numel()
+    def _sample_episodes(self, n: int) -> EpisodeSpec:
         scene = generate_scene(self.cfg.scene, n, self.generator, self.device)
-        self.scene.put(ids, scene)
         params = DynamicsParams.sample(self.cfg.dynamics, n, self.generator, self.device)
-        for name in ("drag", "lag", "acc_low", "acc_high"):
-            getattr(self.params, name)[ids] = getattr(params, name)
-        self.mount[ids] = self._sample_mount(n)
+        if self.camera is None:
+            mount = torch.eye(3, device=self.device).expand(n, 3, 3).clone()
+        else:
+            mount = self.camera.sample_mount(n, self.generator)
         low, high = self.cfg.max_speed
-        self.max_speed[ids] = low + (high - low) * torch.rand(n, generator=self.generator, device=self.device)
+        max_speed = low + (high - low) * torch.rand(n, generator=self.generator, device=self.device)
+        return EpisodeSpec(scene, params, mount, max_speed)
+
+    def _draw_episodes(self, n: int) -> EpisodeSpec:
+        """The next ``n`` episodes of a pool sampled ``n_envs`` at a time: resets of a few envs per step cost a
+        slice instead of a generator call; the sequence stays a deterministic function of the seed."""
+        if self._pool is None or self._pool_next + n > self._pool.max_speed.shape[0]:
+            self._pool, self._pool_next = self._sample_episodes(max(n, self.n_envs)), 0
+        ids = torch.arange(self._pool_next, self._pool_next + n, device=self.device)
+        self._pool_next += n
+        return tensors.take(self._pool, ids)
+
+    def _start_state(self, spec: EpisodeSpec) -> QuadState:
+        """Hovering at the start, at rest, facing the target."""
+        scene, n = spec.scene, spec.max_speed.shape[0]
         heading = scene.target[:, :2] - scene.start[:, :2]
         heading = heading / heading.norm(dim=-1, keepdim=True).clamp_min(1e-6)
         hover = torch.zeros(n, 3, device=self.device)
         hover[:, 2] = self.cfg.dynamics.gravity
-        fresh = QuadState(scene.start, torch.zeros(n, 3, device=self.device), hover, heading)
+        return QuadState(scene.start, torch.zeros(n, 3, device=self.device), hover, heading)
+
+    def _install(self, ids: Tensor, spec: EpisodeSpec, fresh: QuadState) -> None:
+        """Start the episodes ``spec`` in envs ``ids`` from states ``fresh``."""
+        if self.cfg.differentiable:
+            # Earlier steps' autograd graph may have saved these tensors: write the reset into copies, not in place.
+            self.scene, self.params = tensors.clone(self.scene), tensors.clone(self.params)
+            self.mount, self.max_speed = self.mount.clone(), self.max_speed.clone()
+        self.scene.put(ids, spec.scene)
+        tensors.put(self.params, ids, spec.params)
+        self.mount[ids] = spec.mount
+        self.max_speed[ids] = spec.max_speed
+        state = tensors.clone(self.state.detach())
+        tensors.put(state, ids, fresh)
         mask = torch.zeros(self.n_envs, dtype=torch.bool, device=self.device)
         mask[ids] = True
-        self.state = self.state.where(mask, _scatter_state(fresh, ids, self.n_envs, self.state))
+        self.state = self.state.where(mask, state)  # keeps the graph of the envs that go on
         for buffer in (self.episode_step, self.episode_return, self.path_length, self.peak_speed, self.speed_sum):
             buffer[ids] = 0
 
     def _observe(self, state: QuadState, scene: Scene, mount: Tensor, max_speed: Tensor) -> dict[str, Tensor]:
-        obs = {
-            "proprioception": proprioception(state, scene.target, max_speed),
-            "privileged": self._privileged(state, scene, max_speed),
-        }
+        with self._phase("observation"):
+            proprio, privileged = self._state_observation(state, scene, max_speed, self.cfg.privileged_obstacles)
+        obs = {"proprioception": proprio, "privileged": privileged}
         if self.camera is not None:
             with self._phase("camera"):
                 origin, rotation = self.camera.pose(state.position, body_rotation(state.thrust, state.heading), mount)
                 obs["depth"] = self.camera.render(scene, origin.detach(), rotation.detach())
         return obs
 
-    def _privileged(self, state: QuadState, scene: Scene, max_speed: Tensor) -> Tensor:
-        """[target offset, velocity, thrust, body z] (local), v_max, height, then per nearest obstacle the
-        local offset to its nearest point and a presence flag (offsets beyond 5 m are shortened to 5 m)."""
-        frame = yaw_rotation(state.heading)
-        up = body_rotation(state.thrust, state.heading)[:, :, 2]
-        vectors = torch.stack([scene.target - state.position, state.velocity, state.thrust, up], 1)
-        parts = [world_to_local(vectors, frame).flatten(1), max_speed[:, None],
-                 (state.position[:, 2] - scene.ground_height)[:, None]]
-        k = self.cfg.privileged_obstacles
-        if k:
-            n = state.position.shape[0]
-            features = torch.zeros(n, k, 4, device=self.device)
-            total = scene.obstacle_mask.shape[1]
-            if total:
-                sdf = scene.obstacle_sdf(state.position[:, None])[:, 0]
-                m = min(k, total)
-                closest = torch.topk(-sdf, m, dim=1).indices
-                nearest = scene.obstacle_nearest(state.position[:, None])[:, 0]
-                offsets = nearest.gather(1, closest[..., None].expand(-1, -1, 3)) - state.position[:, None]
-                offsets = world_to_local(offsets, frame)
-                offsets = offsets * torch.clamp(5.0 / safe_norm(offsets, keepdim=True), max=1.0)
-                present = scene.obstacle_mask.gather(1, closest)
-                features[:, :m, :3] = torch.where(present[..., None], offsets, 0.0)
-                features[:, :m, 3] = present.float()
-            parts.append(features.flatten(1))
-        return torch.cat(parts, -1)
 
+@dataclass
+class EpisodeSpec:
+    """What a reset samples for each env: the scene, dynamics parameters, camera mount and desired max speed."""
 
-def _scatter_state(fresh: QuadState, ids: Tensor, n: int, like: QuadState) -> QuadState:
-    """A full-batch state holding ``fresh`` at ``ids`` (other rows copied from ``like``, detached)."""
-    out = like.detach()
-    out = QuadState(out.position.clone(), out.velocity.clone(), out.thrust.clone(), out.heading.clone())
-    out.position[ids], out.velocity[ids], out.thrust[ids], out.heading[ids] = (
-        fresh.position, fresh.velocity, fresh.thrust, fresh.heading
-    )
-    return out
+    scene: Scene
+    params: DynamicsParams
+    mount: Tensor  # [n, 3, 3]
+    max_speed: Tensor  # [n]

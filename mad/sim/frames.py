@@ -51,9 +51,8 @@ def body_rotation(thrust: Tensor, heading: Tensor) -> Tensor:
     only for a horizontal thrust along the heading (a 90 deg pitch), where it falls back to the world z axis.
     """
     z_body = thrust / safe_norm(thrust, keepdim=True)
-    h = torch.cat([heading, torch.zeros_like(heading[..., :1])], -1)
-    along = (h * z_body).sum(-1, keepdim=True)
-    x_body = z_body[..., 2:3] * h - along * torch.tensor([0.0, 0.0, 1.0], device=h.device, dtype=h.dtype)
+    along = (heading * z_body[..., :2]).sum(-1, keepdim=True)  # h . z_b, with h horizontal
+    x_body = torch.cat([z_body[..., 2:3] * heading, -along], -1)
     x_body = x_body / safe_norm(x_body, keepdim=True)
     y_body = torch.linalg.cross(z_body, x_body)
     return torch.stack([x_body, y_body, z_body], -1)
@@ -78,16 +77,42 @@ def matrix_to_quaternion(rotation: Tensor) -> Tensor:
     trace = m[..., 0, 0] + m[..., 1, 1] + m[..., 2, 2]
     candidates = torch.stack(
         [
-            torch.stack([1 + trace, m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1]], -1),
-            torch.stack([m[..., 2, 1] - m[..., 1, 2], 1 + 2 * m[..., 0, 0] - trace, m[..., 0, 1] + m[..., 1, 0], m[..., 0, 2] + m[..., 2, 0]], -1),
-            torch.stack([m[..., 0, 2] - m[..., 2, 0], m[..., 0, 1] + m[..., 1, 0], 1 + 2 * m[..., 1, 1] - trace, m[..., 1, 2] + m[..., 2, 1]], -1),
-            torch.stack([m[..., 1, 0] - m[..., 0, 1], m[..., 0, 2] + m[..., 2, 0], m[..., 1, 2] + m[..., 2, 1], 1 + 2 * m[..., 2, 2] - trace], -1),
+            torch.stack(
+                [1 + trace, m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1]], -1
+            ),
+            torch.stack(
+                [
+                    m[..., 2, 1] - m[..., 1, 2],
+                    1 + 2 * m[..., 0, 0] - trace,
+                    m[..., 0, 1] + m[..., 1, 0],
+                    m[..., 0, 2] + m[..., 2, 0],
+                ],
+                -1,
+            ),
+            torch.stack(
+                [
+                    m[..., 0, 2] - m[..., 2, 0],
+                    m[..., 0, 1] + m[..., 1, 0],
+                    1 + 2 * m[..., 1, 1] - trace,
+                    m[..., 1, 2] + m[..., 2, 1],
+                ],
+                -1,
+            ),
+            torch.stack(
+                [
+                    m[..., 1, 0] - m[..., 0, 1],
+                    m[..., 0, 2] + m[..., 2, 0],
+                    m[..., 1, 2] + m[..., 2, 1],
+                    1 + 2 * m[..., 2, 2] - trace,
+                ],
+                -1,
+            ),
         ],
         -2,
     )  # [..., 4, 4]; row i is 2 * q_i * q, numerically best where |q_i| is largest
     diag = torch.stack([trace, m[..., 0, 0], m[..., 1, 1], m[..., 2, 2]], -1)
     best = diag.argmax(-1)
-    q = torch.gather(candidates, -2, best[..., None, None].expand(best.shape + (1, 4))).squeeze(-2)
+    q = torch.gather(candidates, -2, best[..., None, None].expand(*best.shape, 1, 4)).squeeze(-2)
     q = q / q.norm(dim=-1, keepdim=True)
     return torch.where(q[..., :1] < 0, -q, q)
 

@@ -18,6 +18,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from mad.sim import tensors
+
 INF = float("inf")
 _EPS = 1e-12
 
@@ -40,29 +42,25 @@ class _Batched:
 
     def take(self, env_ids: Tensor):
         """The sub-batch of envs ``env_ids``."""
-        return dataclasses.replace(self, **{f.name: getattr(self, f.name)[env_ids] for f in dataclasses.fields(self)})
+        return tensors.take(self, env_ids)
 
     def put(self, env_ids: Tensor, other) -> None:
         """Overwrite envs ``env_ids`` in place with ``other`` (same K)."""
-        for f in dataclasses.fields(self):
-            getattr(self, f.name)[env_ids] = getattr(other, f.name)
+        tensors.put(self, env_ids, other)
 
-    def gather(self, index: Tensor, valid: Tensor):
-        """Entries ``index`` ([n_envs, K']) of each env; entries with ``valid`` False become padding."""
+    def select(self, env_ids: Tensor, entry_ids: Tensor):
+        """One entry per row: a batch of ``len(env_ids)`` rows with K = 1 holding entry ``entry_ids[i]`` of env
+        ``env_ids[i]`` (the camera casts each candidate's rays as its own row)."""
+        flat = env_ids * self.count + entry_ids
         out = {}
         for f in dataclasses.fields(self):
             value = getattr(self, f.name)
-            idx = index.reshape(index.shape + (1,) * (value.dim() - 2)).expand(index.shape + value.shape[2:])
-            out[f.name] = torch.gather(value, 1, idx)
-        out["mask"] = out["mask"] & valid
+            out[f.name] = value.flatten(0, 1).index_select(0, flat)[:, None]  # index_select: fast on CPU
         return dataclasses.replace(self, **out)
 
     @property
     def count(self) -> int:
         return self.mask.shape[1]
-
-    def to(self, device: torch.device | str):
-        return dataclasses.replace(self, **{f.name: getattr(self, f.name).to(device) for f in dataclasses.fields(self)})
 
 
 @dataclass
@@ -81,9 +79,10 @@ class Spheres(_Batched):
         unit = offset / safe_norm(offset, keepdim=True)
         return self.center[:, None] + self.radius[:, None, :, None] * unit  # [n, P, K, 3]
 
-    def culling_sphere(self, origin: Tensor, reach: float) -> tuple[Tensor, Tensor]:
-        """A sphere (center [n, K, 3], radius [n, K]) enclosing the part of each entry within ``reach`` of origin."""
-        return self.center, self.radius
+    def culling_capsule(self, origin: Tensor, reach: float) -> tuple[Tensor, Tensor, Tensor]:
+        """A capsule (ends [n, K, 3] and [n, K, 3], radius [n, K]) enclosing the part of each entry that lies
+        within ``reach`` of ``origin`` [n, 3]; used by the camera to bound where an entry can appear."""
+        return self.center, self.center, self.radius
 
     def ray_hit(self, origin: Tensor, directions: Tensor) -> Tensor:
         to_origin = origin[:, None, :] - self.center  # [n, K, 3]
@@ -126,12 +125,21 @@ class Boxes(_Batched):
         surface = torch.where(inside, snapped, clamped)
         return self.center[:, None] + torch.einsum("nkij,npkj->npki", self.rotation, surface)
 
-    def culling_sphere(self, origin: Tensor, reach: float) -> tuple[Tensor, Tensor]:
-        return self.center, self.half_extent.norm(dim=-1)
+    def culling_capsule(self, origin: Tensor, reach: float) -> tuple[Tensor, Tensor, Tensor]:
+        # Axis along the longest half extent; the radius covers the other two (tight for tall, thin boxes).
+        longest = self.half_extent.argmax(-1, keepdim=True)  # [n, K, 1]
+        half_length = self.half_extent.gather(-1, longest)
+        radius = torch.sqrt((self.half_extent**2).sum(-1) - half_length[..., 0] ** 2)
+        axis = torch.gather(self.rotation, -1, longest[..., None].expand(*longest.shape[:-1], 3, 1))[..., 0]
+        return self.center - half_length * axis, self.center + half_length * axis, radius
 
     def ray_hit(self, origin: Tensor, directions: Tensor) -> Tensor:
         local_origin = torch.einsum("nkc,nkcj->nkj", origin[:, None, :] - self.center, self.rotation)  # [n, K, 3]
-        local_dir = _nonzero(torch.einsum("nrc,nkcj->nrkj", directions, self.rotation))  # [n, R, K, 3]
+        # R^T d as broadcast multiply-adds (fuses under torch.compile; a batched 3x3 matmul does not)
+        rot = self.rotation[:, None]  # [n, 1, K, 3, 3]
+        d = directions[:, :, None, :]  # [n, R, 1, 3]
+        local_dir = d[..., 0:1] * rot[..., 0, :] + d[..., 1:2] * rot[..., 1, :] + d[..., 2:3] * rot[..., 2, :]
+        local_dir = _nonzero(local_dir)  # [n, R, K, 3]
         inv = 1.0 / local_dir
         t_low = (-self.half_extent - local_origin)[:, None] * inv
         t_high = (self.half_extent - local_origin)[:, None] * inv
@@ -184,15 +192,12 @@ class Cylinders(_Batched):
         zz = torch.where(inside & ~side_closer, cap_z, torch.where(inside, z.expand_as(cap_z), outside_z))
         return torch.cat([xy, zz[..., None]], -1)
 
-    def culling_sphere(self, origin: Tensor, reach: float) -> tuple[Tensor, Tensor]:
-        # Only the slice of a tall cylinder within reach in z can be seen: bound that slice, not the whole column.
+    def culling_capsule(self, origin: Tensor, reach: float) -> tuple[Tensor, Tensor, Tensor]:
+        # The axis segment, clipped to the z window within reach (a tall column is only seen in part).
         z = origin[:, None, 2]
         low = torch.maximum(self.z_range[..., 0], z - reach)
-        high = torch.minimum(self.z_range[..., 1], z + reach)
-        half_height = 0.5 * (high - low)
-        center = torch.cat([self.center, (0.5 * (low + high))[..., None]], -1)
-        radius = torch.sqrt(self.radius**2 + half_height.clamp_min(0.0) ** 2)
-        return center, torch.where(high >= low, radius, -INF)
+        high = torch.maximum(torch.minimum(self.z_range[..., 1], z + reach), low)
+        return torch.cat([self.center, low[..., None]], -1), torch.cat([self.center, high[..., None]], -1), self.radius
 
     def ray_hit(self, origin: Tensor, directions: Tensor) -> Tensor:
         to_origin = origin[:, None, :2] - self.center  # [n, K, 2]

@@ -17,7 +17,6 @@ ground at z = 0, start near the origin and the target along +x):
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Literal
@@ -26,6 +25,7 @@ import torch
 from torch import Tensor
 
 from mad.config import ConfigError, check_choice, check_interval, check_range
+from mad.sim import tensors
 from mad.sim.frames import DEG, euler_to_matrix
 from mad.sim.geometry import Boxes, Cylinders, Spheres, ground_sdf
 
@@ -83,22 +83,10 @@ class Scene:
         return self.spheres, self.boxes, self.cylinders
 
     def take(self, env_ids: Tensor) -> Scene:
-        out = {}
-        for f in dataclasses.fields(self):
-            value = getattr(self, f.name)
-            out[f.name] = value[env_ids] if isinstance(value, Tensor) else value.take(env_ids)
-        return Scene(**out)
+        return tensors.take(self, env_ids)
 
     def put(self, env_ids: Tensor, other: Scene) -> None:
-        for f in dataclasses.fields(self):
-            value = getattr(self, f.name)
-            if isinstance(value, Tensor):
-                value[env_ids] = getattr(other, f.name)
-            else:
-                value.put(env_ids, getattr(other, f.name))
-
-    def to(self, device: torch.device | str) -> Scene:
-        return Scene(**{f.name: getattr(self, f.name).to(device) for f in dataclasses.fields(self)})
+        tensors.put(self, env_ids, other)
 
     def obstacle_sdf(self, points: Tensor) -> Tensor:
         """Signed distance to every obstacle (not the ground): [n, P, K_total], inf for padding."""
@@ -107,6 +95,11 @@ class Scene:
     def obstacle_nearest(self, points: Tensor) -> Tensor:
         """Nearest surface point of every obstacle: [n, P, K_total, 3] (padding entries are meaningless)."""
         return torch.cat([family.nearest(points) for family in self.families], -2)
+
+    def obstacle_capsules(self, origin: Tensor, reach: float) -> tuple[Tensor, Tensor, Tensor]:
+        """Culling capsules of every obstacle (see ``culling_capsule``): ends [n, K_total, 3] x 2, radius."""
+        parts = [family.culling_capsule(origin, reach) for family in self.families]
+        return tuple(torch.cat([part[i] for part in parts], 1) for i in range(3))
 
     @property
     def obstacle_mask(self) -> Tensor:
@@ -179,7 +172,9 @@ def _cluttered(cfg: SceneConfig, n: int, s: _Sampler) -> Scene:
     box_height = s.uniform(2.0, 6.0, n, n_box)
     half = torch.stack([s.uniform(0.3, 0.8, n, n_box), s.uniform(0.3, 0.8, n, n_box), box_height / 2], -1)
     rotation = euler_to_matrix(
-        s.uniform(-15 * DEG, 15 * DEG, n, n_box), s.uniform(-15 * DEG, 15 * DEG, n, n_box), s.uniform(-math.pi, math.pi, n, n_box)
+        s.uniform(-15 * DEG, 15 * DEG, n, n_box),
+        s.uniform(-15 * DEG, 15 * DEG, n, n_box),
+        s.uniform(-math.pi, math.pi, n, n_box),
     )
     boxes = Boxes(torch.cat([xy(n_box), (box_height / 2)[..., None]], -1), half, rotation, s.zeros(n, n_box) == 0)
     cyl_z = torch.stack([s.zeros(n, n_cyl), s.uniform(4.0, 8.0, n, n_cyl)], -1)
@@ -208,8 +203,8 @@ def _forest(cfg: SceneConfig, n: int, s: _Sampler) -> Scene:
     iy = torch.arange(ny, device=s.device).repeat(nx).float()
     radius = s.uniform(cfg.tree_radius[0], cfg.tree_radius[1], n, k)
     margin = radius + 0.05  # a tree stays inside its own cell, so neighbours never overlap
-    cell_x = ix * side + s.uniform(margin, side - margin)
-    cell_y = (iy - ny / 2) * side + s.uniform(margin, side - margin)
+    cell_x = ix * side + s.uniform(margin, side - margin, n, k)
+    cell_y = (iy - ny / 2) * side + s.uniform(margin, side - margin, n, k)
     z = torch.stack([s.zeros(n, k), s.uniform(6.0, 10.0, n, k)], -1)
     cylinders = Cylinders(torch.stack([cell_x, cell_y], -1), radius, z, s.zeros(n, k) == 0)
     length, half_w = nx * side, ny * side / 2
@@ -227,15 +222,29 @@ def _corridor(cfg: SceneConfig, n: int, s: _Sampler) -> Scene:
     present = along < length - 4.0
     lateral = s.uniform(-half_w + 0.5, half_w - 0.5, n, n_slots)
     is_box = torch.rand(n, n_slots, generator=s.generator, device=s.device) < 0.5
-    box_half = torch.stack([s.uniform(0.2, 0.8, n, n_slots), s.uniform(0.2, 0.8, n, n_slots), s.zeros(n, n_slots) + height / 2], -1)
+    box_half = torch.stack(
+        [s.uniform(0.2, 0.8, n, n_slots), s.uniform(0.2, 0.8, n, n_slots), s.zeros(n, n_slots) + height / 2], -1
+    )
     box_rot = euler_to_matrix(s.zeros(n, n_slots), s.zeros(n, n_slots), s.uniform(-math.pi, math.pi, n, n_slots))
     box_center = torch.stack([along, lateral, s.zeros(n, n_slots) + height / 2], -1)
 
     # Fixed structure: two side walls and a ceiling, 0.2 m thick, slightly longer than the corridor.
-    wall_center = torch.tensor([[length / 2, half_w + 0.1, height / 2], [length / 2, -half_w - 0.1, height / 2],
-                                [length / 2, 0.0, height + 0.1]], device=s.device)
-    wall_half = torch.tensor([[length / 2 + 4, 0.1, height / 2 + 0.2], [length / 2 + 4, 0.1, height / 2 + 0.2],
-                              [length / 2 + 4, half_w + 0.2, 0.1]], device=s.device)
+    wall_center = torch.tensor(
+        [
+            [length / 2, half_w + 0.1, height / 2],
+            [length / 2, -half_w - 0.1, height / 2],
+            [length / 2, 0.0, height + 0.1],
+        ],
+        device=s.device,
+    )
+    wall_half = torch.tensor(
+        [
+            [length / 2 + 4, 0.1, height / 2 + 0.2],
+            [length / 2 + 4, 0.1, height / 2 + 0.2],
+            [length / 2 + 4, half_w + 0.2, 0.1],
+        ],
+        device=s.device,
+    )
     eye = torch.eye(3, device=s.device)
     boxes = Boxes(
         torch.cat([wall_center.expand(n, 3, 3), box_center], 1),
@@ -244,9 +253,7 @@ def _corridor(cfg: SceneConfig, n: int, s: _Sampler) -> Scene:
         torch.cat([torch.ones(n, 3, dtype=torch.bool, device=s.device), present & is_box], 1),
     )
     cyl_z = torch.stack([s.zeros(n, n_slots), s.zeros(n, n_slots) + height], -1)
-    cylinders = Cylinders(
-        torch.stack([along, lateral], -1), s.uniform(0.2, 0.4, n, n_slots), cyl_z, present & ~is_box
-    )
+    cylinders = Cylinders(torch.stack([along, lateral], -1), s.uniform(0.2, 0.4, n, n_slots), cyl_z, present & ~is_box)
     start = torch.stack([s.zeros(n), s.zeros(n), s.zeros(n) + 1.5], -1)
     target = torch.stack([s.zeros(n) + length, s.zeros(n), s.zeros(n) + 1.5], -1)
     low, high = _arena(s, n, (-4.0, -half_w, 0.0), (length + 4.0, half_w, height))

@@ -1,0 +1,123 @@
+"""Simulator throughput: env-steps/s of NavigationEnv with the depth camera on, split into phases.
+
+    python bench/sim.py --scene cluttered forest --n-envs 64 256 1024 --steps 100 --repeats 5 [--compile]
+
+Prints one JSON line per (scene, n_envs): the median env-steps/s over ``--repeats`` timed runs, the per-step time
+of the dynamics, camera and reward phases (from a separate profiled run), and, as a reference measured in the same
+run, the time of a brute-force render (every pixel against every obstacle, no culling) of the same frames.
+The policy flies toward the target (thrust = g e_z + 2 (v_tar - v)), so episodes collide, succeed and reset.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+
+import torch
+
+from mad.envs.navigation import NavigationConfig, NavigationEnv
+from mad.sim.frames import body_rotation
+from mad.sim.geometry import ground_ray_hit
+from mad.sim.scene import SceneConfig
+
+
+def steer(env: NavigationEnv, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+    proprio = obs["proprioception"]
+    action = 2.0 * (proprio[:, 0:3] - proprio[:, 3:6])
+    action[:, 2] += env.cfg.dynamics.gravity
+    return action
+
+
+def brute_force_render(env: NavigationEnv) -> torch.Tensor:
+    camera, scene, state = env.camera, env.scene, env.state
+    origin, rotation = camera.pose(state.position, body_rotation(state.thrust, state.heading), env.mount)
+    directions = torch.einsum("ij,nkj->nik", camera.pixel_directions, rotation)
+    t = ground_ray_hit(origin, directions, scene.ground_height)
+    for family in scene.families:
+        if family.count:
+            t = torch.minimum(t, family.ray_hit(origin, directions).amin(-1))
+    return t
+
+
+def sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def timed_run(env: NavigationEnv, steps: int) -> float:
+    obs = env.obs
+    sync(env.device)
+    start = time.perf_counter()
+    for _ in range(steps):
+        obs, *_ = env.step(steer(env, obs))
+    sync(env.device)
+    return time.perf_counter() - start
+
+
+def bench(scene: str, n_envs: int, args: argparse.Namespace) -> dict:
+    cfg = NavigationConfig(
+        n_envs=n_envs,
+        device=args.device,
+        seed=0,
+        compile=args.compile,
+        scene=SceneConfig(kind=scene, sparsity=args.sparsity),
+    )
+    env = NavigationEnv(cfg)
+    env.reset()
+    timed_run(env, args.warmup)  # compile, allocator and cache warm-up
+    seconds = [timed_run(env, args.steps) for _ in range(args.repeats)]
+    median = statistics.median(seconds)
+    env.profile = {}
+    timed_run(env, args.steps)
+    phases = {f"{name}_ms": 1e3 * value / args.steps for name, value in env.profile.items()}
+    env.profile = None
+    with torch.no_grad():
+        brute = []
+        for _ in range(3):
+            sync(env.device)
+            start = time.perf_counter()
+            brute_force_render(env)
+            sync(env.device)
+            brute.append(time.perf_counter() - start)
+    brute_ms = 1e3 * statistics.median(brute)
+    return {
+        "bench": "sim",
+        "scene": scene,
+        "sparsity": args.sparsity if scene == "forest" else None,
+        "n_envs": n_envs,
+        "device": args.device,
+        "compile": args.compile,
+        "threads": torch.get_num_threads(),
+        "steps": args.steps,
+        "repeats": args.repeats,
+        "env_steps_per_s": round(n_envs * args.steps / median, 1),
+        "env_steps_per_s_runs": [round(n_envs * args.steps / s, 1) for s in seconds],
+        "step_ms": round(1e3 * median / args.steps, 3),
+        **{key: round(value, 3) for key, value in phases.items()},
+        "bruteforce_camera_ms": round(brute_ms, 3),
+        "camera_speedup_vs_bruteforce": round(brute_ms / phases["camera_ms"], 2),
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument(
+        "--scene", nargs="+", default=["cluttered", "forest"], choices=["cluttered", "forest", "corridor"]
+    )
+    parser.add_argument("--sparsity", type=float, default=10.0, help="forest sparsity (m^2 per tree)")
+    parser.add_argument("--n-envs", nargs="+", type=int, default=[64, 256, 1024])
+    parser.add_argument("--steps", type=int, default=100)
+    parser.add_argument("--warmup", type=int, default=20)
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    parser.add_argument("--compile", action="store_true", help="torch.compile the camera kernels")
+    args = parser.parse_args()
+    for scene in args.scene:
+        for n_envs in args.n_envs:
+            print(json.dumps(bench(scene, n_envs, args)), flush=True)
+
+
+if __name__ == "__main__":
+    main()

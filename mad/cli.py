@@ -1,0 +1,133 @@
+"""The ``mad`` command line.
+
+    mad rollout --scene forest --sparsity 20 --n-envs 4 --steps 300 --policy straight --out run.npz [key=value ...]
+    mad viz rollout run.npz --out run.png
+
+Each subcommand is a pair of small functions: ``_add_<name>(subparsers)`` declares its arguments and sets
+``func`` to ``_cmd_<name>(args) -> int``; register new ones (train, eval, viz grid, viz wm, export, fly) in
+:func:`build_parser`. Heavy imports (torch, matplotlib) happen inside the command functions so that ``mad --help``
+stays fast. Expected failures (:class:`~mad.config.ConfigError`, ``ValueError``, ``FileNotFoundError``) print
+``error: <message>`` to stderr and exit with code 2, like argparse's own usage errors.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+
+from mad.config import ConfigError
+
+EXIT_USAGE = 2
+SCENES = ("cluttered", "forest", "corridor")
+POLICIES = ("random", "hover", "straight")  # mirrors mad.eval.rollout.POLICIES (kept here for a torch-free --help)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="mad", description="MAD quadrotor simulator tools.")
+    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    _add_rollout(commands)
+    viz = commands.add_parser("viz", help="figures of saved results", description="Figures of saved results.")
+    viz_commands = viz.add_subparsers(dest="viz_command", required=True, metavar="WHAT")
+    _add_viz_rollout(viz_commands)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``mad`` console script; returns the exit code (0 ok, 2 usage / config / input error)."""
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exit_:  # argparse already printed its message
+        return exit_.code if isinstance(exit_.code, int) else EXIT_USAGE
+    try:
+        return args.func(args)
+    except (ConfigError, ValueError, FileNotFoundError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return EXIT_USAGE
+
+
+# --------------------------------------------------------------------------------------------------- rollout
+def _add_rollout(commands) -> None:
+    p = commands.add_parser(
+        "rollout",
+        help="run a scripted policy and save every step to .npz",
+        description="Run a scripted policy in the navigation env and save the rollout (docs/rollout_format.md). "
+        "Trailing key=value pairs override NavigationConfig fields (values parsed as YAML), e.g. "
+        "scene.n_obstacles=20 camera.width=64; they apply after the flags. An 'env.' prefix is accepted.",
+    )
+    p.add_argument("--scene", metavar="{" + ",".join(SCENES) + "}", help="scene kind (default: cluttered)")
+    p.add_argument("--sparsity", type=float, help="forest: area per tree in m^2 (default: 20)")
+    p.add_argument("--n-envs", type=int, default=16, help="parallel envs (default: %(default)s)")
+    p.add_argument("--steps", type=int, default=300, help="control steps (default: %(default)s)")
+    p.add_argument("--seed", type=int, default=0, help="env seed; the random policy uses seed + 1 (default: 0)")
+    p.add_argument("--policy", choices=POLICIES, default="straight", help="scripted policy (default: %(default)s)")
+    p.add_argument("--out", required=True, metavar="FILE.npz", help="output file (written atomically)")
+    p.add_argument("--no-depth", action="store_true", help="turn the depth camera off")
+    p.add_argument("overrides", nargs="*", metavar="key=value", help="NavigationConfig overrides")
+    p.set_defaults(func=_cmd_rollout)
+
+
+def rollout_config(args: argparse.Namespace):
+    """The resolved :class:`NavigationConfig` of a ``mad rollout`` call: defaults, then flags, then overrides."""
+    from mad.config import apply_overrides, from_dict, to_dict
+    from mad.envs.navigation import NavigationConfig
+
+    data = to_dict(NavigationConfig())
+    data["n_envs"], data["seed"] = args.n_envs, args.seed
+    if args.scene is not None:
+        data["scene"]["kind"] = args.scene
+    if args.sparsity is not None:
+        data["scene"]["sparsity"] = args.sparsity
+    if args.no_depth:
+        data["render_depth"] = False
+    cfg = from_dict(NavigationConfig, data)
+    overrides = [item.removeprefix("env.") for item in args.overrides]
+    return apply_overrides(cfg, overrides)
+
+
+def _cmd_rollout(args: argparse.Namespace) -> int:
+    from mad.eval.rollout import collect_rollout, save_rollout
+
+    cfg = rollout_config(args)
+    data = collect_rollout(cfg, args.steps, args.policy)
+    path = save_rollout(args.out, data)
+    done = data["terminated"] | data["truncated"]
+    summary = {
+        "file": str(path),
+        "steps": args.steps,
+        "envs": cfg.n_envs,
+        "episodes_finished": int(done.sum()),
+        "successes": int(data["success"].sum()),
+        "collisions": int(data["collision"].sum()),
+    }
+    print(json.dumps(summary))
+    return 0
+
+
+# ----------------------------------------------------------------------------------------------- viz rollout
+def _add_viz_rollout(commands) -> None:
+    p = commands.add_parser(
+        "rollout",
+        help="top-down trajectories and depth frames of a rollout file",
+        description="Top-down scene and trajectories per env plus a strip of depth frames (PNG).",
+    )
+    p.add_argument("file", metavar="FILE.npz", help="file written by 'mad rollout'")
+    p.add_argument("--out", required=True, metavar="FILE.png", help="output image")
+    p.add_argument("--envs", type=int, nargs="+", metavar="ID", help="envs to draw (default: the first 4)")
+    p.add_argument("--frames", type=int, default=8, help="depth frames in the strip (default: %(default)s)")
+    p.set_defaults(func=_cmd_viz_rollout)
+
+
+def _cmd_viz_rollout(args: argparse.Namespace) -> int:
+    from mad.eval.plots import plot_rollout
+    from mad.eval.rollout import load_rollout
+
+    path = plot_rollout(load_rollout(args.file), args.out, env_ids=args.envs, n_frames=args.frames)
+    print(json.dumps({"file": str(path)}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,488 @@
+"""Navigation task: reward eq. (2)-(6) against hand computations, forest generator, seeding, episode logic,
+input validation and the differentiable (SHAC) mode."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from mad.config import ConfigError, load_config
+from mad.envs.navigation import (
+    NavigationConfig,
+    NavigationEnv,
+    RewardConfig,
+    navigation_reward,
+    target_velocity,
+)
+from mad.sim.camera import CameraConfig
+from mad.sim.dynamics import QuadState
+from mad.sim.geometry import Boxes, Cylinders, Spheres
+from mad.sim.scene import Scene, SceneConfig, forest_cells, generate_scene
+
+F64 = torch.float64
+CPU = torch.device("cpu")
+# Paper eq. (3) weights (as set in RewardConfig's defaults).
+PAPER_WEIGHTS = {
+    "collision": 5.0,
+    "velocity": 0.06,
+    "position": 0.5,
+    "height": 0.2,
+    "approach": 0.6,
+    "avoid": 0.3,
+    "jerk": 0.005,
+}
+SURVIVAL = 0.3
+
+
+# ------------------------------------------------------------------------------------------ hand-made scene
+def sphere_scene(centers, radii, target, n):
+    """n envs sharing spheres ``centers`` / ``radii``, ground at z = 0, the given target (float64)."""
+    k = len(centers)
+    spheres = Spheres(
+        torch.tensor(centers, dtype=F64).reshape(1, k, 3).expand(n, k, 3).clone(),
+        torch.tensor(radii, dtype=F64).expand(n, k).clone(),
+        torch.ones(n, k, dtype=torch.bool),
+    )
+    boxes = Boxes(
+        torch.zeros(n, 0, 3, dtype=F64),
+        torch.zeros(n, 0, 3, dtype=F64),
+        torch.zeros(n, 0, 3, 3, dtype=F64),
+        torch.zeros(n, 0, dtype=torch.bool),
+    )
+    cylinders = Cylinders(
+        torch.zeros(n, 0, 2, dtype=F64),
+        torch.zeros(n, 0, dtype=F64),
+        torch.zeros(n, 0, 2, dtype=F64),
+        torch.zeros(n, 0, dtype=torch.bool),
+    )
+    return Scene(
+        spheres,
+        boxes,
+        cylinders,
+        torch.zeros(n, dtype=F64),
+        torch.zeros(n, 3, dtype=F64),
+        torch.tensor(target, dtype=F64).expand(n, 3).clone(),
+        torch.full((n, 3), -50.0, dtype=F64),
+        torch.full((n, 3), 50.0, dtype=F64),
+    )
+
+
+def _vec(*x):
+    return list(map(float, x))
+
+
+def _sub(a, b):
+    return [x - y for x, y in zip(a, b, strict=True)]
+
+
+def _dot(a, b):
+    return sum(x * y for x, y in zip(a, b, strict=True))
+
+
+def _norm(a):
+    return math.sqrt(_dot(a, a))
+
+
+def reference_terms(p, v, prev, cmd, collided, target, vmax, spheres):
+    """Eq. (2)-(6) written out in plain Python for one env."""
+    offset = _sub(target, p)
+    scale = max(_norm(offset) / vmax, 1.0)
+    v_tar = [x / scale for x in offset]
+    err = _norm(_sub(v_tar, v))
+    smooth_l1 = 0.5 * err**2 if err < 1.0 else err - 0.5
+    best = (0.0, 0.0)
+    for center, radius in spheres:
+        to_center = _sub(center, p)
+        dist_c = _norm(to_center)
+        p_rel = [x / dist_c * (dist_c - radius) for x in to_center]  # nearest surface point minus position
+        d = _norm(p_rel)
+        if _dot(p_rel, v) > 0:
+            unit = [x / d for x in p_rel]
+            v_app = [_dot(v, unit) * x for x in unit]
+            v_avoid = _sub(v, v_app)
+            r_app = -_norm(v_app) * math.exp(-d)
+            r_avoid = _norm(v_avoid) * math.exp(-d)
+        else:
+            r_app = r_avoid = 0.0
+        if r_app < best[0]:
+            best = (r_app, r_avoid)
+    return {
+        "survival": SURVIVAL,
+        "collision": -1.0 if collided else 0.0,
+        "velocity": -smooth_l1,
+        "position": math.exp(-_norm(_sub(p, target))),
+        "height": math.exp(-abs(p[2] - target[2])),
+        "jerk": -sum(x * x for x in _sub(cmd, prev)),
+        "approach": best[0],
+        "avoid": best[1],
+    }
+
+
+SPHERES = [([3.0, 0.0, 1.0], 0.5), ([0.0, 3.0, 1.0], 0.5)]
+TARGET = _vec(10, 1, 2)
+CASES = [
+    # position, velocity, previous thrust, command, collided, v_max
+    (_vec(0, 0, 1), _vec(2, 0, 0), _vec(0, 0, 9.81), _vec(1, -2, 11), False, 3.0),  # head-on to sphere 0
+    (_vec(0, 0, 1), _vec(-1, -0.5, 0), _vec(0, 0, 9.81), _vec(0, 0, 9.81), False, 4.0),  # moving away from both
+    (_vec(2, 1, 1.5), _vec(1, -1, 0.2), _vec(3, 1, 8), _vec(-2, 4, 12), True, 5.0),  # oblique, collided
+    (_vec(9.7, 0.8, 1.9), _vec(0.1, 0.1, 0), _vec(0, 0, 9.81), _vec(0.5, 0, 9), False, 3.0),  # near target
+    (_vec(0.5, 0.5, 1), _vec(2, 1.5, 0), _vec(0, 0, 9.81), _vec(0, 0, 9.81), False, 6.0),  # approaches both
+]
+
+
+def _batch():
+    n = len(CASES)
+    cols = list(zip(*CASES, strict=True))
+    p, v, prev, cmd = (torch.tensor(c, dtype=F64) for c in cols[:4])
+    collided = torch.tensor(cols[4])
+    vmax = torch.tensor(cols[5], dtype=F64)
+    state = QuadState(p, v, prev.clone(), torch.tensor([[1.0, 0.0]], dtype=F64).expand(n, 2))
+    return state, prev, cmd, collided, vmax, sphere_scene([c for c, _ in SPHERES], [r for _, r in SPHERES], TARGET, n)
+
+
+def test_reward_terms_match_hand_computation():
+    state, prev, cmd, collided, vmax, scene = _batch()
+    total, terms = navigation_reward(state, prev, cmd, collided, scene, vmax, RewardConfig())
+    assert set(terms) == {"survival", "collision", "velocity", "position", "height", "approach", "avoid", "jerk"}
+    for i, case in enumerate(CASES):
+        expected = reference_terms(*case[:5], TARGET, case[5], SPHERES)
+        for name, value in expected.items():
+            assert terms[name][i].item() == pytest.approx(value, rel=1e-6, abs=1e-6), (i, name)  # safe_norm: +-1e-6
+        weighted = SURVIVAL + sum(PAPER_WEIGHTS[name] * expected[name] for name in PAPER_WEIGHTS)
+        assert total[i].item() == pytest.approx(weighted, rel=1e-6, abs=1e-6), i
+
+
+def test_reward_hand_numbers_head_on():
+    # Case 0 by hand: p_rel = (2.5, 0, 0), v = (2, 0, 0) all along p_rel: r_app = -2 e^-2.5, r_avoid = 0;
+    # v_tar = 3 * (10, 1, 1) / |(10, 1, 1)|; sphere 1 is perpendicular to v (v . p_rel = 0): not approached.
+    state, prev, cmd, collided, vmax, scene = _batch()
+    _, terms = navigation_reward(state, prev, cmd, collided, scene, vmax, RewardConfig())
+    assert terms["approach"][0].item() == pytest.approx(-2 * math.exp(-2.5))
+    assert terms["avoid"][0].item() == pytest.approx(0.0, abs=1e-6)
+    v_tar = [3 * x / math.sqrt(102) for x in (10, 1, 1)]
+    err = math.dist(v_tar, (2, 0, 0))
+    assert terms["velocity"][0].item() == pytest.approx(-(err - 0.5) if err >= 1 else -0.5 * err**2)
+    assert terms["position"][0].item() == pytest.approx(math.exp(-math.sqrt(102)))
+    assert terms["height"][0].item() == pytest.approx(math.exp(-1.0))
+    assert terms["jerk"][0].item() == pytest.approx(-(1 + 4 + 1.19**2))
+    assert terms["survival"][0].item() == pytest.approx(0.3)
+    # moving away: no approach / avoid reward
+    assert terms["approach"][1].item() == 0.0 and terms["avoid"][1].item() == 0.0
+    assert terms["collision"].tolist() == [0.0, 0.0, -1.0, 0.0, 0.0]
+    # case 4 approaches both spheres: the most dangerous one (lowest r_app) is used
+    assert terms["approach"][4].item() < 0 and terms["avoid"][4].item() > 0
+
+
+def test_reward_weights_are_applied():
+    state, prev, cmd, collided, vmax, scene = _batch()
+    weights = RewardConfig(
+        survival=0.7, collision=2.0, velocity=0.3, position=1.5, height=0.1, approach=2.0, avoid=0.9, jerk=0.01
+    )
+    total, terms = navigation_reward(state, prev, cmd, collided, scene, vmax, weights)
+    expected = 0.7 + sum(getattr(weights, k) * terms[k] for k in PAPER_WEIGHTS)
+    torch.testing.assert_close(total, expected)
+    assert (terms["survival"] == 0.7).all()
+
+
+def test_reward_without_obstacles_has_no_approach_terms():
+    n = 3
+    scene = sphere_scene([], [], TARGET, n)
+    state = QuadState(
+        torch.rand(n, 3, dtype=F64),
+        torch.rand(n, 3, dtype=F64),
+        torch.zeros(n, 3, dtype=F64),
+        torch.tensor([[1.0, 0.0]], dtype=F64).expand(n, 2),
+    )
+    _, terms = navigation_reward(
+        state,
+        state.thrust,
+        state.thrust,
+        torch.zeros(n, dtype=torch.bool),
+        scene,
+        torch.full((n,), 3.0, dtype=F64),
+        RewardConfig(),
+    )
+    assert (terms["approach"] == 0).all() and (terms["avoid"] == 0).all()
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 2**31 - 1))
+def test_target_velocity_eq2(seed):
+    g = torch.Generator().manual_seed(seed)
+    n = 32
+    position = torch.randn(n, 3, generator=g, dtype=F64) * 5
+    target = torch.randn(n, 3, generator=g, dtype=F64) * 5
+    max_speed = 0.1 + 8 * torch.rand(n, generator=g, dtype=F64)
+    v = target_velocity(position, target, max_speed)
+    offset = target - position
+    dist = offset.norm(dim=-1)
+    far = dist >= max_speed
+    # capped at v_max, pointing at the target
+    torch.testing.assert_close(v.norm(dim=-1)[far], max_speed[far])
+    cos = (v * offset).sum(-1) / (v.norm(dim=-1) * dist)
+    torch.testing.assert_close(cos, torch.ones(n, dtype=F64))
+    # within v_max of the target it is the offset itself
+    torch.testing.assert_close(v[~far], offset[~far])
+    assert (v.norm(dim=-1) <= max_speed + 1e-9).all()
+
+
+# --------------------------------------------------------------------------------------------------- forest
+@pytest.mark.parametrize("sparsity", [10.0, 20.0, 30.0])
+def test_forest_density_and_cells(sparsity):
+    cfg = SceneConfig(kind="forest", sparsity=sparsity)
+    n = 4
+    scene = generate_scene(cfg, n, torch.Generator().manual_seed(int(sparsity)), CPU)
+    nx, ny, side = forest_cells(cfg)
+    assert side == pytest.approx(math.sqrt(sparsity))
+    trees = scene.cylinders
+    area = nx * side * ny * side
+    counts = trees.mask.sum(-1)
+    for count in counts.tolist():
+        assert count / area == pytest.approx(1.0 / sparsity)
+    assert scene.spheres.mask.sum() == 0 and scene.boxes.mask.sum() == 0
+    lo, hi = cfg.tree_radius
+    assert (trees.radius >= lo).all() and (trees.radius <= hi).all()
+    x, y, r = trees.center[..., 0], trees.center[..., 1], trees.radius
+    # each tree lies inside its own cell (cells tile x in [0, nx side], y in [-ny side / 2, ny side / 2])
+    cx = torch.floor(x / side)
+    cy = torch.floor(y / side + ny / 2)
+    assert ((cx >= 0) & (cx < nx) & (cy >= 0) & (cy < ny)).all()
+    assert (x - r >= cx * side).all() and (x + r <= (cx + 1) * side).all()
+    assert (y - r >= (cy - ny / 2) * side).all() and (y + r <= (cy + 1 - ny / 2) * side).all()
+    cell_ids = (cx * ny + cy).long()
+    for env in range(n):
+        assert sorted(cell_ids[env].tolist()) == list(range(nx * ny))  # one tree per cell
+        gap = torch.cdist(trees.center[env], trees.center[env]) - (r[env][:, None] + r[env][None, :])
+        gap.fill_diagonal_(math.inf)
+        assert gap.min() > 0  # trees never overlap
+    # the jitter inside the cells is random, not one shared offset
+    fraction = x / side - cx
+    assert fraction.std() > 0.05
+    assert not torch.allclose(fraction[0], fraction[1])
+    # start before and target after the forest
+    assert (scene.start[:, 0] < 0).all() and (scene.target[:, 0] > nx * side).all()
+
+
+# ----------------------------------------------------------------------------------------------- seeding
+def _rollout(seed, steps=40):
+    cfg = NavigationConfig(n_envs=6, seed=seed, episode_time=1.0, camera=CameraConfig(height=9, width=16))
+    env = NavigationEnv(cfg)
+    obs = env.reset()
+    g = torch.Generator().manual_seed(1234)
+    records = [obs]
+    resets = 0
+    for _ in range(steps):
+        action = torch.rand(cfg.n_envs, 3, generator=g) * torch.tensor([16.0, 16.0, 10.0]) + torch.tensor(
+            [-8.0, -8.0, 5.0]
+        )
+        obs, reward, terminated, truncated, _ = env.step(action)
+        records.append({**obs, "reward": reward, "terminated": terminated, "truncated": truncated})
+        resets += int((terminated | truncated).sum())
+    return records, resets
+
+
+def test_same_seed_reproduces_rollout_bit_for_bit():
+    first, resets = _rollout(seed=7)
+    second, _ = _rollout(seed=7)
+    assert resets >= 6  # the 1 s time limit (30 steps) reset every env at least once
+    for a, b in zip(first, second, strict=True):
+        assert a.keys() == b.keys()
+        assert "depth" in a
+        for key in a:
+            assert torch.equal(a[key], b[key]), key
+
+
+def test_different_seed_differs():
+    first, _ = _rollout(seed=7, steps=3)
+    other, _ = _rollout(seed=8, steps=3)
+    assert not torch.equal(first[0]["privileged"], other[0]["privileged"])
+    assert not torch.equal(first[-1]["reward"], other[-1]["reward"])
+
+
+# ------------------------------------------------------------------------------------------------ bad input
+def test_bad_config_values():
+    with pytest.raises(ConfigError, match=r"scene\.kind"):
+        SceneConfig(kind="jungle")
+    with pytest.raises(ConfigError, match=r"scene\.sparsity"):
+        SceneConfig(sparsity=-5.0)
+    with pytest.raises(ConfigError, match=r"scene\.sparsity"):
+        SceneConfig(kind="forest", sparsity=-5.0)
+    with pytest.raises(ConfigError, match=r"scene\.kind"):
+        load_config(NavigationConfig, overrides=["scene.kind=jungle"])
+    with pytest.raises(ConfigError, match=r"scene\.sparsity"):
+        load_config(NavigationConfig, overrides=["scene.sparsity=-1"])
+
+
+def test_bad_actions():
+    env = NavigationEnv(NavigationConfig(n_envs=4, render_depth=False))
+    with pytest.raises(RuntimeError, match="reset"):
+        env.step(torch.zeros(4, 3))
+    env.reset()
+    for shape in [(4, 2), (3, 3), (4, 3, 1), (12,)]:
+        with pytest.raises(ValueError, match=r"\(4, 3\)"):
+            env.step(torch.zeros(shape))
+    bad = torch.zeros(4, 3)
+    bad[2, 1] = float("nan")
+    with pytest.raises(ValueError, match="NaN"):
+        env.step(bad)
+    bad[2, 1] = float("inf")
+    with pytest.raises(ValueError, match="inf"):
+        env.step(bad)
+    with pytest.raises(TypeError):
+        env.step([[0.0, 0.0, 9.81]] * 4)
+
+
+# -------------------------------------------------------------------------------------------- episode logic
+def _hover(env):
+    action = torch.zeros(env.n_envs, 3)
+    action[:, 2] = env.cfg.dynamics.gravity
+    return action
+
+
+def test_collision_terminates():
+    env = NavigationEnv(NavigationConfig(n_envs=4, render_depth=False, seed=1))
+    env.reset()
+    env.state.position[0, 2] = 0.1  # within the 0.2 m drone radius of the ground
+    _, reward, terminated, truncated, info = env.step(_hover(env))
+    assert terminated.tolist() == [True, False, False, False]
+    assert not truncated.any()
+    assert info["collision"][0] and info["reward_terms"]["collision"][0] == -1.0
+    episode = info["episode"]
+    assert episode["env_ids"].tolist() == [0]
+    assert episode["collision"].tolist() == [True] and episode["success"].tolist() == [False]
+    assert reward[0] < reward[1] - 4.0  # the -5 collision penalty
+
+
+def test_timeout_truncates():
+    env = NavigationEnv(NavigationConfig(n_envs=4, render_depth=False, seed=2, episode_time=0.2))
+    env.reset()
+    assert env.max_episode_steps == 6
+    for _ in range(5):
+        _, _, terminated, truncated, info = env.step(_hover(env))
+        assert not terminated.any() and not truncated.any() and "episode" not in info
+    _, _, terminated, truncated, info = env.step(_hover(env))
+    assert truncated.all() and not terminated.any()
+    assert info["episode"]["time_out"].all()
+    assert info["episode"]["length"].tolist() == [6] * 4
+    assert (env.episode_step == 0).all()
+
+
+def test_success_truncates_and_final_observation():
+    env = NavigationEnv(NavigationConfig(n_envs=4, render_depth=True, seed=3, camera=CameraConfig(height=9, width=16)))
+    obs0 = env.reset()
+    env.scene.target[1] = env.state.position[1] + torch.tensor([0.1, 0.0, 0.0])
+    obs, _, terminated, truncated, info = env.step(_hover(env))
+    assert truncated.tolist() == [False, True, False, False] and not terminated.any()
+    episode = info["episode"]
+    assert episode["env_ids"].tolist() == [1]
+    assert episode["success"].tolist() == [True] and not episode["time_out"].any()
+    assert info["reward_terms"]["position"][1].item() == pytest.approx(math.exp(-0.1), rel=1e-4)
+    final = info["final_observation"]
+    for key in ("proprioception", "privileged"):
+        assert not torch.equal(final[key][1], obs[key][1]), key
+        assert torch.equal(final[key][[0, 2, 3]], obs[key][[0, 2, 3]]), key
+    # pre-reset: the target 0.1 m ahead; post-reset: a fresh episode at rest at the new start
+    assert final["privileged"][1, :3].norm().item() == pytest.approx(0.1, abs=1e-4)  # local-frame target offset
+    assert torch.equal(obs["proprioception"][1, 3:6], torch.zeros(3))
+    torch.testing.assert_close(env.state.position[1], env.scene.start[1])
+    assert obs["privileged"][1, :3].norm() > 5.0  # the new target is across the scene
+    assert not torch.equal(obs["privileged"][1], obs0["privileged"][1])  # a new scene, not the old start
+    assert obs["depth"].shape == (4, 9, 16) and final["depth"].shape == (4, 9, 16)
+
+
+def test_leaving_arena_truncates():
+    env = NavigationEnv(NavigationConfig(n_envs=2, render_depth=False, seed=4))
+    env.reset()
+    env.state.position[0, 2] = env.scene.arena_high[0, 2] + 0.5
+    _, _, terminated, truncated, info = env.step(_hover(env))
+    assert truncated.tolist() == [True, False] and not terminated.any()
+    assert info["episode"]["out_of_arena"].tolist() == [True]
+
+
+# --------------------------------------------------------------------------------------- differentiable mode
+def _diff_env(seed=0, **kwargs):
+    env = NavigationEnv(NavigationConfig(n_envs=4, seed=seed, differentiable=True, render_depth=False, **kwargs))
+    env.reset()
+    return env
+
+
+def _actions(n_steps=5, n_envs=4):
+    g = torch.Generator().manual_seed(99)
+    return [
+        torch.rand(n_envs, 3, generator=g) * torch.tensor([8.0, 8.0, 8.0]) + torch.tensor([-4.0, -4.0, 6.0])
+        for _ in range(n_steps)
+    ]
+
+
+def _return(env, actions, env_index=None):
+    total = 0.0
+    for action in actions:
+        _, reward, _, _, _ = env.step(action)
+        total = total + (reward.sum() if env_index is None else reward[env_index])
+    return total
+
+
+def test_differentiable_gradients_reach_actions():
+    env = _diff_env()
+    actions = [a.requires_grad_(True) for a in _actions()]
+    total = _return(env, actions)
+    total.backward()
+    for a in actions:
+        assert a.grad is not None and torch.isfinite(a.grad).all()
+        assert a.grad.abs().sum() > 0
+
+
+def test_differentiable_gradient_matches_finite_differences():
+    base = _actions()
+    actions = [a.clone().requires_grad_(True) for a in base]
+    _return(_diff_env(), actions, env_index=0).backward()
+    grads = torch.stack([a.grad[0] for a in actions])  # [steps, 3]
+    assert torch.isfinite(grads).all()
+    eps = 0.05
+    with torch.no_grad():
+        for step, comp in [(0, 0), (0, 2), (2, 1), (4, 2)]:
+            values = []
+            for sign in (1.0, -1.0):
+                perturbed = [a.clone() for a in base]
+                perturbed[step][0, comp] += sign * eps
+                values.append(float(_return(_diff_env(), perturbed, env_index=0)))
+            fd = (values[0] - values[1]) / (2 * eps)
+            analytic = grads[step, comp].item()
+            assert analytic == pytest.approx(fd, rel=1e-2, abs=1e-4), (step, comp, analytic, fd)
+
+
+def test_differentiable_rollout_through_auto_reset():
+    # Episodes of 3 steps: the 5-step rollout crosses a reset of every env, and backward must still work.
+    env = _diff_env(episode_time=3 / 30)
+    actions = [a.requires_grad_(True) for a in _actions()]
+    total = 0.0
+    for i, action in enumerate(actions):
+        _, reward, terminated, truncated, _ = env.step(action)
+        total = total + reward.sum()
+        if i == 2:
+            assert truncated.all() and not terminated.any()
+    total.backward()
+    for a in actions:
+        assert a.grad is not None and torch.isfinite(a.grad).all() and a.grad.abs().sum() > 0
+
+
+def test_detach_cuts_the_graph():
+    env = _diff_env()
+    first, second = (a.requires_grad_(True) for a in _actions(2))
+    env.step(first)
+    env.detach()
+    _, reward, _, _, _ = env.step(second)
+    reward.sum().backward()
+    assert first.grad is None and second.grad is not None
+
+
+def test_non_differentiable_mode_has_no_graph():
+    env = NavigationEnv(NavigationConfig(n_envs=2, render_depth=False))
+    env.reset()
+    action = torch.zeros(2, 3, requires_grad=True)
+    obs, reward, _, _, _ = env.step(action + torch.tensor([0.0, 0.0, 9.81]))
+    assert not reward.requires_grad and not obs["proprioception"].requires_grad

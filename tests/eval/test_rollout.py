@@ -1,0 +1,193 @@
+"""Rollout dump: shapes, save/load, and the time alignment of states, observations and episode tables."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from mad.config import apply_overrides, from_dict
+from mad.envs.navigation import REWARD_TERMS, NavigationConfig, proprioception
+from mad.eval.rollout import collect_rollout, load_rollout, save_rollout
+from mad.sim.camera import Camera
+from mad.sim.dynamics import QuadState
+from mad.sim.frames import body_rotation, quaternion_to_matrix
+from mad.sim.geometry import Boxes, Cylinders, Spheres
+from mad.sim.scene import Scene
+
+
+def config(*overrides: str) -> NavigationConfig:
+    return apply_overrides(NavigationConfig(), ["n_envs=2", "camera.height=6", "camera.width=8", *overrides])
+
+
+@pytest.fixture(scope="module")
+def resetting():
+    """Random policy with a 0.2 s time limit: every env truncates at steps 5, 11, ... (plus any collision)."""
+    cfg = config("n_envs=3", "episode_time=0.2", "seed=3")
+    return cfg, collect_rollout(cfg, 14, "random")
+
+
+def t(x: np.ndarray) -> torch.Tensor:
+    return torch.from_numpy(np.ascontiguousarray(x))
+
+
+def scene_row(data: dict, rows: np.ndarray) -> Scene:
+    def get(name: str) -> torch.Tensor:
+        return t(data[name][rows])
+
+    return Scene(
+        Spheres(get("sphere_center"), get("sphere_radius"), get("sphere_mask")),
+        Boxes(get("box_center"), get("box_half_extent"), get("box_rotation"), get("box_mask")),
+        Cylinders(get("cylinder_center"), get("cylinder_radius"), get("cylinder_z_range"), get("cylinder_mask")),
+        get("ground_height"),
+        get("start"),
+        get("target"),
+        get("arena_low"),
+        get("arena_high"),
+    )
+
+
+@pytest.mark.parametrize("kind", ["cluttered", "forest", "corridor"])
+@pytest.mark.parametrize("policy", ["random", "hover", "straight"])
+def test_fields_and_shapes(kind, policy):
+    cfg = config(f"scene.kind={kind}", "scene.n_obstacles=9")
+    steps, n = 4, 2
+    data = collect_rollout(cfg, steps, policy)
+    e = data["episode_env"].shape[0]
+    assert e >= n
+    for key in ("position", "velocity", "thrust", "action", "command"):
+        assert data[key].shape == (steps, n, 3) and data[key].dtype == np.float32, key
+    assert data["quaternion"].shape == (steps, n, 4)
+    assert data["yaw"].shape == (steps, n)
+    assert data["local_rotation"].shape == (steps, n, 3, 3)
+    assert data["depth"].shape == (steps, n, 6, 8)
+    assert data["proprioception"].shape == (steps, n, 9)
+    for key in ("reward", *(f"reward_{name}" for name in REWARD_TERMS)):
+        assert data[key].shape == (steps, n), key
+    for key in ("terminated", "truncated", "success", "collision", "episode_start"):
+        assert data[key].shape == (steps, n) and data[key].dtype == bool, key
+    assert data["episode_index"].shape == (steps, n)
+    assert data["initial_position"].shape == (e, 3) and data["initial_depth"].shape == (e, 6, 8)
+    assert data["target"].shape == (e, 3) and data["camera_mount_rotation"].shape == (e, 3, 3)
+    assert data["acc_low"].shape == (e, 3) and data["drag"].shape == (e,)
+    assert data["cylinder_z_range"].shape[-1] == 2 and data["box_rotation"].shape[-2:] == (3, 3)
+    assert data["K"].shape == (3, 3) and data["camera_mount_offset"].shape == (3,)
+    assert str(data["scene_kind"]) == kind and str(data["policy"]) == policy and int(data["seed"]) == cfg.seed
+    assert from_dict(NavigationConfig, json.loads(str(data["config"]))) == cfg
+    for key, value in data.items():
+        if value.dtype.kind == "f":
+            assert np.isfinite(value).all(), key
+    assert (data["depth"] > 0).all() and (data["depth"] <= cfg.camera.max_range).all()
+    np.testing.assert_array_equal(data["episode_env"][:n], np.arange(n))
+    assert data["episode_start"][0].all()
+
+
+def test_save_load_round_trip(tmp_path, resetting):
+    _, data = resetting
+    path = save_rollout(tmp_path / "sub" / "run.data", data)  # the name is kept as given
+    assert path == tmp_path / "sub" / "run.data" and sorted(p.name for p in path.parent.iterdir()) == ["run.data"]
+    loaded = load_rollout(path)
+    assert loaded.keys() == data.keys()
+    for key, value in data.items():
+        assert loaded[key].dtype == value.dtype, key
+        np.testing.assert_array_equal(loaded[key], value, err_msg=key)
+    with pytest.raises(FileNotFoundError, match="not found"):
+        load_rollout(tmp_path / "missing.npz")
+    np.savez(tmp_path / "other.npz", x=np.zeros(3))
+    with pytest.raises(ValueError, match="not a rollout"):
+        load_rollout(tmp_path / "other.npz")
+
+
+def test_alignment_at_resets(resetting):
+    cfg, data = resetting
+    done = data["terminated"] | data["truncated"]
+    steps, n = done.shape
+    assert done[5].all() and done[11].all()  # the time limit
+    assert data["episode_env"].shape[0] == n + done.sum()
+    camera = Camera(cfg.camera)
+    for step in range(steps):
+        rows = data["episode_index"][step]
+        state = QuadState(*(t(data[key][step]) for key in ("position", "velocity", "thrust", "heading")))
+        # the recorded observation is rendered from the recorded (pre-reset) state and its episode's scene
+        expected = proprioception(state, t(data["target"][rows]), t(data["max_speed"][rows]))
+        np.testing.assert_allclose(data["proprioception"][step], expected.numpy(), atol=1e-5)
+        scene = scene_row(data, rows)
+        origin, rotation = camera.pose(
+            state.position, body_rotation(state.thrust, state.heading), t(data["camera_mount_rotation"][rows])
+        )
+        np.testing.assert_allclose(data["depth"][step], camera.render(scene, origin, rotation).numpy(), atol=1e-4)
+        # reward terms are the unweighted terms of the total
+        weights = cfg.reward
+        total = data["reward_survival"][step] + sum(
+            getattr(weights, name) * data[f"reward_{name}"][step] for name in REWARD_TERMS[1:]
+        )
+        np.testing.assert_allclose(data["reward"][step], total, rtol=1e-5, atol=1e-5)
+        if step + 1 < steps:  # a reset starts a new episode row at the next step
+            nxt = data["episode_index"][step + 1]
+            np.testing.assert_array_equal(nxt != rows, done[step])
+            np.testing.assert_array_equal(data["episode_start"][step + 1], done[step])
+    # the new rows hold the reset state: start position, at rest, hovering, with their first observation
+    new = np.arange(n, data["episode_env"].shape[0])
+    np.testing.assert_array_equal(data["initial_position"][new], data["start"][new])
+    np.testing.assert_array_equal(data["initial_velocity"][new], 0.0)
+    np.testing.assert_allclose(data["initial_thrust"][new][:, 2], cfg.dynamics.gravity)
+    first = QuadState(*(t(data[f"initial_{key}"]) for key in ("position", "velocity", "thrust", "heading")))
+    expected = proprioception(first, t(data["target"]), t(data["max_speed"]))
+    np.testing.assert_allclose(data["initial_proprioception"], expected.numpy(), atol=1e-5)
+    assert set(data["episode_start_step"][new]) == {6, 12}
+    for row in new:  # the row's first action follows the reset of its env
+        env, start = data["episode_env"][row], data["episode_start_step"][row]
+        assert done[start - 1, env] and data["episode_index"][start, env] == row
+    # per-episode scenes differ across a reset, and the reset step still shows the old episode's state
+    assert not np.allclose(data["target"][new[:n]], data["target"][:n])
+    assert not np.allclose(data["position"][5], data["initial_position"][new[:n]])
+
+
+def test_attitude_and_command_fields(resetting):
+    _, data = resetting
+    rotation = quaternion_to_matrix(t(data["quaternion"])).numpy()
+    up = data["thrust"] / np.linalg.norm(data["thrust"], axis=-1, keepdims=True)
+    np.testing.assert_allclose(rotation[..., :, 2], up, atol=1e-5)  # body z along the thrust
+    assert (data["quaternion"][..., 0] >= 0).all()
+    np.testing.assert_allclose(data["yaw"], np.arctan2(data["heading"][..., 1], data["heading"][..., 0]), atol=1e-6)
+    np.testing.assert_allclose(data["local_rotation"][..., :2, 0], data["heading"], atol=1e-6)
+    rows = data["episode_index"]
+    np.testing.assert_array_equal(
+        data["command"], np.clip(data["action"], data["acc_low"][rows], data["acc_high"][rows])
+    )
+    assert ((data["action"] >= data["acc_low"][rows]) & (data["action"] <= data["acc_high"][rows])).all()
+
+
+def test_hover_keeps_position():
+    data = collect_rollout(config("scene.kind=forest"), 30, "hover")
+    assert not (data["terminated"] | data["truncated"]).any()
+    drift = np.abs(data["position"] - data["initial_position"][:2][None]).max()
+    assert drift < 1e-3
+    np.testing.assert_allclose(data["command"], np.broadcast_to([0.0, 0.0, 9.81], data["command"].shape), atol=1e-6)
+
+
+def test_straight_approaches_target():
+    data = collect_rollout(config("scene.kind=corridor", "render_depth=false"), 30, "straight")
+    assert not (data["terminated"] | data["truncated"]).any()
+    distance = np.linalg.norm(data["position"] - data["target"][:2][None], axis=-1)
+    initial = np.linalg.norm(data["initial_position"] - data["target"], axis=-1)
+    assert (distance[-1] < initial - 0.5).all()
+    assert (np.diff(distance, axis=0) < 0).all()
+    assert "depth" not in data and "initial_depth" not in data and not bool(data["render_depth"])
+
+
+def test_random_policy_is_seeded():
+    a = collect_rollout(config("render_depth=false"), 3, "random")
+    b = collect_rollout(config("render_depth=false"), 3, "random")
+    c = collect_rollout(config("render_depth=false", "seed=1"), 3, "random")
+    np.testing.assert_array_equal(a["action"], b["action"])
+    assert not np.allclose(a["action"], c["action"])
+
+
+def test_bad_arguments():
+    with pytest.raises(ValueError, match="policy='fly'"):
+        collect_rollout(config(), 2, "fly")
+    with pytest.raises(ValueError, match="steps"):
+        collect_rollout(config(), 0, "hover")

@@ -1,0 +1,120 @@
+"""The ``mad`` command line: rollout and viz rollout end to end, and clean exit-code-2 errors."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import matplotlib.image
+import numpy as np
+import pytest
+
+from mad.cli import main
+from mad.eval.rollout import load_rollout
+
+SMALL = ["--n-envs", "2", "--steps", "5", "camera.height=6", "camera.width=8"]
+
+
+def test_rollout_and_viz(tmp_path, capsys):
+    out = tmp_path / "run.npz"
+    code = main(
+        [
+            "rollout",
+            "--scene",
+            "forest",
+            "--sparsity",
+            "16",
+            "--seed",
+            "4",
+            "--policy",
+            "straight",
+            "--out",
+            str(out),
+            *SMALL,
+            "scene.width=8",
+        ]
+    )
+    assert code == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary["file"] == str(out) and summary["steps"] == 5 and summary["envs"] == 2
+    assert {"episodes_finished", "successes", "collisions"} <= summary.keys()
+    data = load_rollout(out)
+    assert data["position"].shape == (5, 2, 3) and data["depth"].shape == (5, 2, 6, 8)
+    cfg = json.loads(str(data["config"]))
+    assert cfg["scene"]["kind"] == "forest" and cfg["scene"]["sparsity"] == 16 and cfg["scene"]["width"] == 8
+    assert cfg["seed"] == 4 and str(data["policy"]) == "straight"
+
+    png = tmp_path / "figs" / "run.png"
+    assert main(["viz", "rollout", str(out), "--out", str(png)]) == 0
+    assert png.stat().st_size > 20_000
+    image = matplotlib.image.imread(png)
+    assert image.shape[0] > 300 and image.shape[1] > 300
+    assert image[..., :3].std() > 0.05  # not blank
+    assert len(np.unique(image[..., :3].reshape(-1, 3), axis=0)) > 50
+
+
+def test_no_depth_and_overrides(tmp_path, capsys):
+    out = tmp_path / "nodepth.npz"
+    assert (
+        main(
+            [
+                "rollout",
+                "--scene",
+                "corridor",
+                "--policy",
+                "hover",
+                "--no-depth",
+                "--out",
+                str(out),
+                *SMALL,
+                "env.seed=9",
+            ]
+        )
+        == 0
+    )
+    data = load_rollout(out)
+    assert "depth" not in data and int(data["seed"]) == 9
+    png = tmp_path / "nodepth.png"
+    assert main(["viz", "rollout", str(out), "--out", str(png), "--envs", "1"]) == 0
+    assert png.stat().st_size > 5_000
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["rollout", "--scene", "jungle"], "scene.kind='jungle'"),
+        (["rollout", "scene.n_obstacle=3"], "unknown config key 'scene.n_obstacle'"),
+        (["rollout", "n_envs=0"], "env.n_envs=0 is out of range"),
+        (["rollout", "notakeyvalue"], "must look like key=value"),
+        (["rollout", "--steps", "0"], "steps must be a positive integer"),
+    ],
+)
+def test_rollout_errors(tmp_path, capsys, argv, message):
+    out = tmp_path / "x.npz"
+    assert main([*argv, "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and message in err
+    assert "Traceback" not in err
+    assert not out.exists()
+
+
+def test_viz_errors(tmp_path, capsys):
+    assert main(["viz", "rollout", str(tmp_path / "missing.npz"), "--out", str(tmp_path / "x.png")]) == 2
+    assert "error: " in capsys.readouterr().err
+    np.savez(tmp_path / "other.npz", x=np.zeros(2))
+    assert main(["viz", "rollout", str(tmp_path / "other.npz"), "--out", str(tmp_path / "x.png")]) == 2
+    assert "not a rollout" in capsys.readouterr().err
+
+
+def test_usage_errors(capsys):
+    assert main(["rollout", "--policy", "fly", "--out", "x.npz"]) == 2
+    assert "invalid choice" in capsys.readouterr().err
+    assert main([]) == 2
+    assert main(["--help"]) == 0
+    assert "rollout" in capsys.readouterr().out
+
+
+def test_exit_status_of_module():
+    result = subprocess.run([sys.executable, "-m", "mad.cli", "rollout"], capture_output=True, text=True, timeout=60)
+    assert result.returncode == 2 and "--out" in result.stderr
