@@ -3,8 +3,8 @@
     python bench/sim.py --scene cluttered forest --n-envs 64 256 1024 --steps 100 --repeats 5 [--compile]
 
 Prints one JSON line per (scene, n_envs): the median env-steps/s over ``--repeats`` timed runs, the per-step time
-of the dynamics, camera and reward phases (from a separate profiled run), and, as a reference measured in the same
-run, the time of a brute-force render (every pixel against every obstacle, no culling) of the same frames.
+of the env's phases (physics = dynamics + reward fused, observation, camera; from a separate profiled run), the
+dynamics and the reward timed on their own, and, as a reference measured in the same run, a brute-force render (every pixel against every obstacle, no culling) of the same frames.
 The policy flies toward the target (thrust = g e_z + 2 (v_tar - v)), so episodes collide, succeed and reset.
 """
 
@@ -17,8 +17,9 @@ import time
 
 import torch
 
-from mad.envs.navigation import NavigationConfig, NavigationEnv
-from mad.sim.frames import body_rotation
+from mad.envs.navigation import NavigationConfig, NavigationEnv, navigation_reward
+from mad.sim import dynamics
+from mad.sim.frames import body_rotation, local_to_world, yaw_rotation
 from mad.sim.geometry import ground_ray_hit
 from mad.sim.scene import SceneConfig
 
@@ -39,6 +40,38 @@ def brute_force_render(env: NavigationEnv) -> torch.Tensor:
         if family.count:
             t = torch.minimum(t, family.ray_hit(origin, directions).amin(-1))
     return t
+
+
+def split_physics(env: NavigationEnv, steps: int) -> dict[str, float]:
+    """Per-step ms of the dynamics (clip, rotate, RK4) and of the reward (collision + eq. 3-6) on their own, on
+    the env's current batch, with the env's compile setting (the env fuses both into one "physics" phase)."""
+    cfg = env.cfg
+    compiled = torch.compile if cfg.compile else (lambda fn: fn)
+
+    def dynamics_only(state, action):
+        command = local_to_world(dynamics.clip_command(action, env.params), yaw_rotation(state.heading))
+        return dynamics.step(state, command, env.params, cfg.dynamics), command
+
+    def reward_only(state, previous_thrust, command):
+        collided = env.scene.sdf(state.position[:, None])[:, 0] <= cfg.drone_radius
+        return navigation_reward(state, previous_thrust, command, collided, env.scene, env.max_speed, cfg.reward)
+
+    run_dynamics, run_reward = compiled(dynamics_only), compiled(reward_only)
+    action = steer(env, env.obs)
+    out = {}
+    with torch.no_grad():
+        for name, call in (
+            ("dynamics_ms", lambda: run_dynamics(env.state, action)),
+            ("reward_ms", lambda: run_reward(env.state, env.state.thrust, action)),
+        ):
+            call()
+            sync(env.device)
+            start = time.perf_counter()
+            for _ in range(steps):
+                call()
+            sync(env.device)
+            out[name] = 1e3 * (time.perf_counter() - start) / steps
+    return out
 
 
 def sync(device: torch.device) -> None:
@@ -73,6 +106,7 @@ def bench(scene: str, n_envs: int, args: argparse.Namespace) -> dict:
     timed_run(env, args.steps)
     phases = {f"{name}_ms": 1e3 * value / args.steps for name, value in env.profile.items()}
     env.profile = None
+    phases.update(split_physics(env, args.steps))
     with torch.no_grad():
         brute = []
         for _ in range(3):
@@ -109,7 +143,7 @@ def main() -> None:
     parser.add_argument("--sparsity", type=float, default=10.0, help="forest sparsity (m^2 per tree)")
     parser.add_argument("--n-envs", nargs="+", type=int, default=[64, 256, 1024])
     parser.add_argument("--steps", type=int, default=100)
-    parser.add_argument("--warmup", type=int, default=20)
+    parser.add_argument("--warmup", type=int, default=50, help="untimed steps first (compile, recompiles)")
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--compile", action="store_true", help="torch.compile the camera kernels")

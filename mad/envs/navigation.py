@@ -278,7 +278,7 @@ class NavigationEnv:
         self.obs = {key: value.detach() for key, value in self.obs.items()}
 
     def privileged_state(self) -> Tensor:
-        """Full state for asymmetric critics: [n, privileged_dim] (see :meth:`_privileged`)."""
+        """Full state for asymmetric critics: [n, privileged_dim] (see :func:`state_observation`)."""
         return self.obs["privileged"]
 
     # ------------------------------------------------------------------------------------ internals
