@@ -4,7 +4,8 @@
 
 Prints one JSON line per (scene, n_envs): the median env-steps/s over ``--repeats`` timed runs, the per-step time
 of the env's phases (physics = dynamics + reward fused, observation, camera; from a separate profiled run), the
-dynamics and the reward timed on their own, and, as a reference measured in the same run, a brute-force render (every pixel against every obstacle, no culling) of the same frames.
+dynamics and the reward timed on their own, and, as a reference measured in the same run, a brute-force render
+(every pixel against every obstacle, no culling) of the same frames.
 The policy flies toward the target (thrust = g e_z + 2 (v_tar - v)), so episodes collide, succeed and reset.
 """
 
