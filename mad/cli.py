@@ -2,6 +2,8 @@
 
     mad rollout --scene forest --sparsity 20 --n-envs 4 --steps 300 --policy straight --out run.npz [key=value ...]
     mad viz rollout run.npz --out run.png
+    mad rollout --grids --n-envs 2 --steps 100 --out grids.npz
+    mad viz grid grids.npz --env 0 --step 40 --out grid.png --gif grid.gif
 
 Each subcommand is a pair of small functions: ``_add_<name>(subparsers)`` declares its arguments and sets
 ``func`` to ``_cmd_<name>(args) -> int``; register new ones (train, eval, viz grid, viz wm, export, fly) in
@@ -31,6 +33,7 @@ def build_parser() -> argparse.ArgumentParser:
     viz = commands.add_parser("viz", help="figures of saved results", description="Figures of saved results.")
     viz_commands = viz.add_subparsers(dest="viz_command", required=True, metavar="WHAT")
     _add_viz_rollout(viz_commands)
+    _add_viz_grid(viz_commands)
     return parser
 
 
@@ -65,6 +68,11 @@ def _add_rollout(commands) -> None:
     p.add_argument("--policy", choices=POLICIES, default="straight", help="scripted policy (default: %(default)s)")
     p.add_argument("--out", required=True, metavar="FILE.npz", help="output file (written atomically)")
     p.add_argument("--no-depth", action="store_true", help="turn the depth camera off")
+    p.add_argument(
+        "--grids",
+        action="store_true",
+        help="also record the robocentric occupancy and visibility grid maps (needs the depth camera)",
+    )
     p.add_argument("overrides", nargs="*", metavar="key=value", help="NavigationConfig overrides")
     p.set_defaults(func=_cmd_rollout)
 
@@ -82,6 +90,10 @@ def rollout_config(args: argparse.Namespace):
         data["scene"]["sparsity"] = args.sparsity
     if args.no_depth:
         data["render_depth"] = False
+    if args.grids:
+        if args.no_depth:
+            raise ConfigError("--grids needs the depth camera (the visibility map is built from it); drop --no-depth")
+        data["grid_maps"] = True
     cfg = from_dict(NavigationConfig, data)
     overrides = [item.removeprefix("env.") for item in args.overrides]
     return apply_overrides(cfg, overrides)
@@ -126,6 +138,36 @@ def _cmd_viz_rollout(args: argparse.Namespace) -> int:
 
     path = plot_rollout(load_rollout(args.file), args.out, env_ids=args.envs, n_frames=args.frames)
     print(json.dumps({"file": str(path)}))
+    return 0
+
+
+# -------------------------------------------------------------------------------------------------- viz grid
+def _add_viz_grid(commands) -> None:
+    p = commands.add_parser(
+        "grid",
+        help="occupancy / visibility grid maps of one step of a 'mad rollout --grids' file",
+        description="3-D voxel view, depth frame and top-down / side projections of the robocentric occupancy and "
+        "visibility maps of one env at one step (PNG); --gif also animates the episode containing that step.",
+    )
+    p.add_argument("file", metavar="FILE.npz", help="file written by 'mad rollout --grids'")
+    p.add_argument("--env", type=int, default=0, help="env id (default: %(default)s)")
+    p.add_argument("--step", type=int, help="step index (default: the last recorded step of the env's first episode)")
+    p.add_argument("--out", required=True, metavar="FILE.png", help="output image")
+    p.add_argument("--gif", metavar="OUT.gif", help="also write an animation of the episode containing --step")
+    p.add_argument("--frames", type=int, default=60, help="at most this many GIF frames (default: %(default)s)")
+    p.set_defaults(func=_cmd_viz_grid)
+
+
+def _cmd_viz_grid(args: argparse.Namespace) -> int:
+    from mad.eval.plots import animate_grid, plot_grid
+    from mad.eval.rollout import load_rollout
+
+    data = load_rollout(args.file)
+    path = plot_grid(data, args.out, env=args.env, step=args.step)
+    summary = {"file": str(path)}
+    if args.gif is not None:
+        summary["gif"] = str(animate_grid(data, args.gif, env=args.env, step=args.step, max_frames=args.frames))
+    print(json.dumps(summary))
     return 0
 
 

@@ -1,4 +1,4 @@
-"""The ``mad`` command line: rollout and viz rollout end to end, and clean exit-code-2 errors."""
+"""The ``mad`` command line: rollout, viz rollout and viz grid end to end, and clean exit-code-2 errors."""
 
 from __future__ import annotations
 
@@ -9,6 +9,7 @@ import sys
 import matplotlib.image
 import numpy as np
 import pytest
+from PIL import Image
 
 from mad.cli import main
 from mad.eval.rollout import load_rollout
@@ -80,9 +81,49 @@ def test_no_depth_and_overrides(tmp_path, capsys):
     assert png.stat().st_size > 5_000
 
 
+def test_grids_rollout_and_viz_grid(tmp_path, capsys):
+    out = tmp_path / "grids.npz"
+    argv = ["rollout", "--grids", "--policy", "straight", "--out", str(out), "--n-envs", "2", "--steps", "8"]
+    assert main([*argv, "camera.height=6", "camera.width=8", "grid.voxel_size=0.5"]) == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary["file"] == str(out) and summary["steps"] == 8
+    data = load_rollout(out)
+    assert data["occupancy"].shape == data["visibility"].shape == (8, 2, 16, 16, 8)
+    assert data["occupancy"].dtype == bool and data["initial_visibility"].shape[1:] == (16, 16, 8)
+    assert float(data["grid_voxel_size"]) == 0.5 and json.loads(str(data["config"]))["grid_maps"] is True
+
+    png, gif = tmp_path / "g" / "grid.png", tmp_path / "g" / "grid.gif"
+    argv = ["viz", "grid", str(out), "--env", "1", "--step", "3", "--out", str(png), "--gif", str(gif)]
+    assert main([*argv, "--frames", "4"]) == 0
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1]) == {"file": str(png), "gif": str(gif)}
+    image = matplotlib.image.imread(png)
+    assert png.stat().st_size > 50_000 and image.shape[0] > 600 and image[..., :3].std() > 0.05
+    with Image.open(gif) as frames:
+        assert frames.n_frames == 4
+    assert main(["viz", "grid", str(out), "--out", str(tmp_path / "default.png")]) == 0  # env 0, default step
+
+    assert main(["viz", "grid", str(out), "--env", "2", "--out", str(tmp_path / "x.png")]) == 2
+    assert "env=2 is out of range; allowed [0, 1]" in capsys.readouterr().err
+    assert main(["viz", "grid", str(out), "--step", "8", "--out", str(tmp_path / "x.png")]) == 2
+    assert "step=8 is out of range; allowed [0, 7]" in capsys.readouterr().err
+    assert not (tmp_path / "x.png").exists()
+
+
+def test_viz_grid_needs_grids(tmp_path, capsys):
+    out = tmp_path / "plain.npz"
+    assert main(["rollout", "--policy", "hover", "--out", str(out), *SMALL]) == 0
+    capsys.readouterr()
+    assert main(["viz", "grid", str(out), "--out", str(tmp_path / "x.png")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and "no grid maps" in err and "mad rollout --grids" in err
+
+
 @pytest.mark.parametrize(
     ("argv", "message"),
     [
+        (["rollout", "--grids", "--no-depth"], "--grids needs the depth camera"),
+        (["rollout", "--grids", "render_depth=false"], "env.grid_maps=true needs the camera"),
+        (["rollout", "--grids", "grid.voxel_size=0.3"], "integer multiple of grid.voxel_size"),
         (["rollout", "--scene", "jungle"], "scene.kind='jungle'"),
         (["rollout", "scene.n_obstacle=3"], "unknown config key 'scene.n_obstacle'"),
         (["rollout", "n_envs=0"], "env.n_envs=0 is out of range"),

@@ -28,6 +28,7 @@ from mad.sim.camera import Camera, CameraConfig
 from mad.sim.dynamics import DynamicsConfig, DynamicsParams, QuadState
 from mad.sim.frames import body_rotation, local_to_world, world_to_local, yaw_rotation
 from mad.sim.geometry import safe_norm
+from mad.sim.gridmap import Grid, GridConfig, occupancy, update_visibility
 from mad.sim.scene import Scene, SceneConfig, generate_scene
 
 PROPRIOCEPTION_DIM = 9
@@ -69,6 +70,8 @@ class NavigationConfig:
     privileged_obstacles: int = 8  # nearest obstacles described in the privileged critic state
     differentiable: bool = False  # keep the autograd graph through steps (SHAC); call env.detach() to cut it
     compile: bool = False  # torch.compile the camera kernels (same output; compiles once, cached on disk)
+    grid_maps: bool = False  # add robocentric "occupancy" and "visibility" maps [n, V] bool to the observation
+    grid: GridConfig = field(default_factory=GridConfig)
 
     def __post_init__(self) -> None:
         check_range("env.n_envs", self.n_envs, 1, 1 << 22)
@@ -77,6 +80,8 @@ class NavigationConfig:
         check_range("env.success_radius", self.success_radius, 0.01, 10.0)
         check_range("env.drone_radius", self.drone_radius, 0.0, 2.0)
         check_range("env.privileged_obstacles", self.privileged_obstacles, 0, 256)
+        if self.grid_maps and not self.render_depth:
+            raise ConfigError("env.grid_maps=true needs the camera: the visibility map is built from the depth image")
         if not (self.device == "cpu" or self.device.startswith("cuda")):
             raise ConfigError(f"env.device={self.device!r} is not allowed; use cpu or cuda[:index]")
 
@@ -209,6 +214,7 @@ class NavigationEnv:
         self.generator = torch.Generator(device=self.device).manual_seed(cfg.seed)
         self.camera = Camera(cfg.camera, self.device, compile=cfg.compile) if cfg.render_depth else None
         self.profile: dict[str, float] | None = None  # set to {} to accumulate seconds per phase
+        self.grid = Grid(cfg.grid, self.device, compile=cfg.compile) if cfg.grid_maps else None
         compiled = torch.compile if cfg.compile else (lambda fn: fn)
         self._transition = compiled(transition)
         self._state_observation = compiled(state_observation)
@@ -251,6 +257,8 @@ class NavigationEnv:
         shapes = {"proprioception": (PROPRIOCEPTION_DIM,), "privileged": (self.privileged_dim,)}
         if self.camera is not None:
             shapes["depth"] = (self.cfg.camera.height, self.cfg.camera.width)
+        if self.grid is not None:
+            shapes["occupancy"] = shapes["visibility"] = (self.grid.n_voxels,)
         return shapes
 
     # ------------------------------------------------------------------------------------------- API
@@ -259,7 +267,7 @@ class NavigationEnv:
         with self._grad_context():
             spec = self._draw_episodes(self.n_envs)
             self._install(torch.arange(self.n_envs, device=self.device), spec, self._start_state(spec))
-            self.obs = self._observe(self.state, self.scene, self.mount, self.max_speed)
+            self.obs = self._observe(self.state, self.scene, self.mount, self.max_speed, self.state, None)
         return self.obs
 
     def step(self, action: Tensor):
@@ -339,7 +347,7 @@ class NavigationEnv:
         done_ids = (terminated | truncated).nonzero()[:, 0]
         info: dict = {"reward_terms": terms, "final_state": state, "success": success, "collision": collided}
         if done_ids.numel() == 0:
-            obs = self._observe(state, self.scene, self.mount, self.max_speed)
+            obs = self._observe(state, self.scene, self.mount, self.max_speed, previous, self.obs.get("visibility"))
             info["final_observation"] = obs
         else:
             info["episode"] = self._episode_record(done_ids, success, collided, time_out, outside)
@@ -347,11 +355,16 @@ class NavigationEnv:
             spec = self._draw_episodes(done_ids.numel())
             fresh = self._start_state(spec)
             # One observation pass over the pre-reset batch and the new episodes' first states together.
+            history = self.obs.get("visibility")
+            if history is not None:  # new episodes start with nothing seen
+                history = torch.cat([history, history.new_zeros(done_ids.numel(), history.shape[1])])
             both = self._observe(
                 tensors.cat(state, fresh),
                 tensors.cat(self.scene, spec.scene),
                 torch.cat([self.mount, spec.mount]),
                 torch.cat([self.max_speed, spec.max_speed]),
+                tensors.cat(previous, fresh),
+                history,
             )
             info["final_observation"] = {key: value[:n] for key, value in both.items()}
             obs = {key: value[:n].clone() for key, value in both.items()}
@@ -427,14 +440,46 @@ class NavigationEnv:
         for buffer in (self.episode_step, self.episode_return, self.path_length, self.peak_speed, self.speed_sum):
             buffer[ids] = 0
 
-    def _observe(self, state: QuadState, scene: Scene, mount: Tensor, max_speed: Tensor) -> dict[str, Tensor]:
+    def _observe(
+        self,
+        state: QuadState,
+        scene: Scene,
+        mount: Tensor,
+        max_speed: Tensor,
+        previous: QuadState,
+        visibility: Tensor | None,
+    ) -> dict[str, Tensor]:
+        """Observation of ``state``; ``previous`` and ``visibility`` (the last VGM, None = nothing seen yet) are
+        the pose and map that the visibility history is carried from."""
         with self._phase("observation"):
             proprio, privileged = self._state_observation(state, scene, max_speed, self.cfg.privileged_obstacles)
         obs = {"proprioception": proprio, "privileged": privileged}
-        if self.camera is not None:
-            with self._phase("camera"):
-                origin, rotation = self.camera.pose(state.position, body_rotation(state.thrust, state.heading), mount)
-                obs["depth"] = self.camera.render(scene, origin.detach(), rotation.detach())
+        if self.camera is None:
+            return obs
+        with self._phase("camera"):
+            origin, rotation = self.camera.pose(state.position, body_rotation(state.thrust, state.heading), mount)
+            origin, rotation = origin.detach(), rotation.detach()
+            obs["depth"] = self.camera.render(scene, origin, rotation)
+        if self.grid is not None:
+            with self._phase("grids"):
+                position, frame = state.position.detach(), yaw_rotation(state.heading.detach())
+                if visibility is None:
+                    visibility = torch.zeros(
+                        position.shape[0], self.grid.n_voxels, dtype=torch.bool, device=self.device
+                    )
+                obs["occupancy"] = occupancy(self.grid, scene, position, frame)
+                obs["visibility"] = update_visibility(
+                    self.grid,
+                    visibility,
+                    previous.position.detach(),
+                    yaw_rotation(previous.heading.detach()),
+                    obs["depth"],
+                    self.camera,
+                    origin,
+                    rotation,
+                    position,
+                    frame,
+                )
         return obs
 
 

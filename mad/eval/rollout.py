@@ -10,7 +10,10 @@ The file format (field names, shapes, units, frames, time alignment) is document
   desired max speed) and the episode's first observation (``initial_*``). Rows ``0 .. n_envs - 1`` are the
   episodes running at the start of the rollout (row ``i`` is env ``i``), so ``data["target"][i]`` is env ``i``'s
   first target; every auto-reset appends a row, and ``episode_index[t, i]`` names the row of step ``t``;
-- scalars: ``dt``, camera intrinsics and mount offset, scene kind, seed, policy and the resolved config as JSON.
+- scalars: ``dt``, camera intrinsics and mount offset, scene kind, seed, policy and the resolved config as JSON;
+- with ``NavigationConfig.grid_maps`` (``mad rollout --grids``): the robocentric occupancy / visibility maps per
+  step (``occupancy``, ``visibility`` bool ``[steps, n_envs, X, Y, Z]``, same alignment as ``depth``) and per
+  episode (``initial_occupancy``, ``initial_visibility``), plus the grid definition (``grid_*`` scalars).
 """
 
 from __future__ import annotations
@@ -34,6 +37,11 @@ from mad.sim.dynamics import QuadState
 from mad.sim.frames import body_rotation, heading_yaw, matrix_to_quaternion, yaw_rotation
 
 FORMAT_VERSION = 1
+GRID_MAPS = ("occupancy", "visibility")  # observation keys of NavigationConfig.grid_maps, stored as [..., X, Y, Z]
+GRID_INDEX_ORDER = (
+    "C order over [X, Y, Z]: flat = (ix * Y + iy) * Z + iz; ix local x forward, iy local y left, iz up; "
+    "voxel (0,0,0) corner at (x_range[0], y_range[0], z_range[0]) of the drone-centred local frame"
+)
 POLICIES = ("random", "hover", "straight")
 STRAIGHT_GAIN = 2.0  # 1/s: velocity-tracking gain of the "straight" policy
 
@@ -82,6 +90,17 @@ def _state_fields(state: QuadState) -> dict[str, np.ndarray]:
     }
 
 
+def _grid_maps(env: NavigationEnv, obs: dict[str, Tensor], ids: Tensor | None = None) -> dict[str, np.ndarray]:
+    """The observation's grid maps as bool ``[n, X, Y, Z]`` (a reshape of the flat ``[n, V]`` maps, C order)."""
+    if env.grid is None:
+        return {}
+    out = {}
+    for key in GRID_MAPS:
+        value = obs[key] if ids is None else obs[key][ids]
+        out[key] = _np(value).reshape(value.shape[0], *env.grid.shape)
+    return out
+
+
 def _episode_fields(env: NavigationEnv, ids: Tensor, obs: dict[str, Tensor]) -> dict[str, np.ndarray]:
     """What a reset samples for envs ``ids``, and their first state and observation (``initial_*``)."""
     scene = env.scene.take(ids)
@@ -115,6 +134,8 @@ def _episode_fields(env: NavigationEnv, ids: Tensor, obs: dict[str, Tensor]) -> 
     out["initial_proprioception"] = _np(obs["proprioception"][ids])
     if "depth" in obs:
         out["initial_depth"] = _np(obs["depth"][ids])
+    for key, value in _grid_maps(env, obs, ids).items():
+        out[f"initial_{key}"] = value
     return out
 
 
@@ -154,6 +175,8 @@ def collect_rollout(env_cfg: NavigationConfig, steps: int, policy: str, progress
             record("proprioception", _np(final["proprioception"]))
             if "depth" in final:
                 record("depth", _np(final["depth"]))
+            for key, value in _grid_maps(env, final).items():
+                record(key, value)
             record("reward", _np(reward))
             for name, term in info["reward_terms"].items():
                 record(f"reward_{name}", _np(term))
@@ -213,6 +236,24 @@ def _metadata(env: NavigationEnv, cfg: NavigationConfig, steps: int, policy: str
         "max_range": np.array(cfg.camera.max_range, dtype=np.float64),
         "camera_mount_offset": np.array(cfg.camera.mount_offset, dtype=np.float64),
         "config": np.array(json.dumps(to_dict(cfg), sort_keys=True)),
+        "grid_maps": np.array(env.grid is not None),
+        **_grid_metadata(env),
+    }
+
+
+def _grid_metadata(env: NavigationEnv) -> dict[str, np.ndarray]:
+    """Definition of the robocentric grid (only when the env builds grid maps)."""
+    if env.grid is None:
+        return {}
+    grid = env.grid.cfg
+    return {
+        "grid_x_range": np.array(grid.x_range, dtype=np.float64),
+        "grid_y_range": np.array(grid.y_range, dtype=np.float64),
+        "grid_z_range": np.array(grid.z_range, dtype=np.float64),
+        "grid_voxel_size": np.array(grid.voxel_size, dtype=np.float64),
+        "grid_shape": np.array(env.grid.shape, dtype=np.int32),
+        "grid_index_order": np.array(GRID_INDEX_ORDER),
+        "grid_free_on_no_return": np.array(grid.free_on_no_return),
     }
 
 
@@ -223,6 +264,7 @@ def save_rollout(path: str | os.PathLike, data: dict[str, np.ndarray]) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes the file private (0600); give it the usual permissions
         with os.fdopen(fd, "wb") as f:
             np.savez_compressed(f, **data)
             f.flush()
@@ -232,6 +274,12 @@ def save_rollout(path: str | os.PathLike, data: dict[str, np.ndarray]) -> Path:
         Path(tmp).unlink(missing_ok=True)
         raise
     return path
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
 
 
 def load_rollout(path: str | os.PathLike) -> dict[str, np.ndarray]:

@@ -1,4 +1,5 @@
-"""Rollout dump: shapes, save/load, and the time alignment of states, observations and episode tables."""
+"""Rollout dump: shapes, save/load, the time alignment of states, observations and episode tables, and the grid
+maps of ``grid_maps=true`` rollouts."""
 
 from __future__ import annotations
 
@@ -10,12 +11,15 @@ import torch
 
 from mad.config import apply_overrides, from_dict
 from mad.envs.navigation import REWARD_TERMS, NavigationConfig, proprioception
-from mad.eval.rollout import collect_rollout, load_rollout, save_rollout
+from mad.eval.rollout import GRID_INDEX_ORDER, collect_rollout, load_rollout, save_rollout
 from mad.sim.camera import Camera
 from mad.sim.dynamics import QuadState
 from mad.sim.frames import body_rotation, quaternion_to_matrix
 from mad.sim.geometry import Boxes, Cylinders, Spheres
+from mad.sim.gridmap import Grid, current_visibility, occupancy, update_visibility
 from mad.sim.scene import Scene
+
+GRID_FIELDS = ("occupancy", "visibility", "initial_occupancy", "initial_visibility", "grid_shape", "grid_voxel_size")
 
 
 def config(*overrides: str) -> NavigationConfig:
@@ -88,6 +92,7 @@ def test_save_load_round_trip(tmp_path, resetting):
     _, data = resetting
     path = save_rollout(tmp_path / "sub" / "run.data", data)  # the name is kept as given
     assert path == tmp_path / "sub" / "run.data" and sorted(p.name for p in path.parent.iterdir()) == ["run.data"]
+    assert path.stat().st_mode & 0o044  # readable by others (not mkstemp's private 0600)
     loaded = load_rollout(path)
     assert loaded.keys() == data.keys()
     for key, value in data.items():
@@ -191,3 +196,126 @@ def test_bad_arguments():
         collect_rollout(config(), 2, "fly")
     with pytest.raises(ValueError, match="steps"):
         collect_rollout(config(), 0, "hover")
+
+
+# ------------------------------------------------------------------------------------------------- grid maps
+@pytest.fixture(scope="module")
+def grids():
+    """Grid maps on, random policy, 0.2 s episodes: resets after steps 5, 11, 17 (plus any collision)."""
+    cfg = config("grid_maps=true", "episode_time=0.2", "seed=5", "scene.n_obstacles=40")
+    return cfg, collect_rollout(cfg, 20, "random")
+
+
+def test_grid_fields_and_shapes(grids, resetting):
+    cfg, data = grids
+    steps, n = data["reward"].shape
+    e = data["episode_env"].shape[0]
+    shape = Grid(cfg.grid).shape
+    assert shape == (20, 20, 10)
+    for key in ("occupancy", "visibility"):
+        assert data[key].shape == (steps, n, *shape) and data[key].dtype == bool, key
+        assert data[f"initial_{key}"].shape == (e, *shape) and data[f"initial_{key}"].dtype == bool, key
+    assert bool(data["grid_maps"]) and bool(data["render_depth"])
+    np.testing.assert_array_equal(data["grid_shape"], shape)
+    assert data["grid_shape"].dtype == np.int32
+    for axis in "xyz":
+        extent = data[f"grid_{axis}_range"]
+        assert extent.shape == (2,) and extent.dtype == np.float64
+        np.testing.assert_array_equal(extent, getattr(cfg.grid, f"{axis}_range"))
+    assert float(data["grid_voxel_size"]) == cfg.grid.voxel_size
+    assert bool(data["grid_free_on_no_return"]) is cfg.grid.free_on_no_return
+    assert str(data["grid_index_order"]) == GRID_INDEX_ORDER and "(ix * Y + iy) * Z + iz" in GRID_INDEX_ORDER
+    assert data["occupancy"].any() and data["visibility"].any() and not data["visibility"].all()
+    assert (data["episode_index"] >= n).any()  # the rollout crosses resets
+    _, plain = resetting  # a rollout without grid maps has none of the fields
+    assert not bool(plain["grid_maps"]) and not any(key in plain for key in GRID_FIELDS)
+
+
+def test_grid_maps_match_recompute(grids):
+    """The recorded maps follow from the recorded states, depth images and scenes (docs/rollout_format.md): the
+    occupancy of step t from position[t] / local_rotation[t] in the scene of episode_index[t], the visibility from
+    depth[t] and the visibility of the previous step (or the episode's initial_visibility), carried over."""
+    cfg, data = grids
+    steps, n = data["reward"].shape
+    grid, camera = Grid(cfg.grid), Camera(cfg.camera)
+    flat = grid.n_voxels
+
+    def camera_pose(position, thrust, heading, rows):
+        return camera.pose(position, body_rotation(thrust, heading), t(data["camera_mount_rotation"][rows]))
+
+    # first observation of every episode: nothing carried over
+    rows = np.arange(data["episode_env"].shape[0])
+    state = [t(data[f"initial_{key}"]) for key in ("position", "thrust", "heading", "local_rotation")]
+    origin, rotation = camera_pose(*state[:3], rows)
+    expected = current_visibility(grid, t(data["initial_depth"]), camera, origin, rotation, state[0], state[3])
+    np.testing.assert_array_equal(data["initial_visibility"].reshape(-1, flat), expected.numpy())
+    expected = occupancy(grid, scene_row(data, rows), state[0], state[3])
+    np.testing.assert_array_equal(data["initial_occupancy"].reshape(-1, flat), expected.numpy())
+
+    for step in range(steps):
+        rows = data["episode_index"][step]
+        position, thrust, heading, local = (
+            t(data[key][step]) for key in ("position", "thrust", "heading", "local_rotation")
+        )
+        expected = occupancy(grid, scene_row(data, rows), position, local)
+        np.testing.assert_array_equal(data["occupancy"][step].reshape(n, flat), expected.numpy(), err_msg=f"{step}")
+        fresh = data["episode_start"][step]  # carried from the episode's first observation, else from step - 1
+        source = {"": step - 1, "initial_": rows}
+
+        def previous(key, fresh=fresh, source=source):
+            new = data[f"initial_{key}"][source["initial_"]]
+            return t(np.where(fresh.reshape(-1, *[1] * (new.ndim - 1)), new, data[key][max(source[""], 0)]))
+
+        origin, rotation = camera_pose(position, thrust, heading, rows)
+        expected = update_visibility(
+            grid,
+            previous("visibility").reshape(n, flat),
+            previous("position"),
+            previous("local_rotation"),
+            t(data["depth"][step]),
+            camera,
+            origin,
+            rotation,
+            position,
+            local,
+        )
+        np.testing.assert_array_equal(data["visibility"][step].reshape(n, flat), expected.numpy(), err_msg=f"{step}")
+
+
+def test_grid_layout_axes(grids):
+    """z is the last axis and runs upward: the levels whose centres lie at or below the ground are fully occupied,
+    in the documented local frame (voxel centres at range low + (i + 0.5) * voxel_size)."""
+    _, data = grids
+    size = float(data["grid_voxel_size"])
+    centres_z = data["grid_z_range"][0] + (np.arange(data["grid_shape"][2]) + 0.5) * size
+    checked = 0
+    for step in range(data["reward"].shape[0]):
+        for env in range(data["reward"].shape[1]):
+            ground = data["ground_height"][data["episode_index"][step, env]]
+            below = centres_z + data["position"][step, env, 2] <= ground - 1e-4
+            assert data["occupancy"][step, env][..., below].all()
+            checked += below.sum()
+    assert checked > 0  # the grid reaches the ground in this rollout
+
+
+def test_grid_maps_equal_env_observation(grids):
+    """Replaying the recorded actions in a fresh env gives the recorded maps as the pre-reset final observation."""
+    from mad.envs.navigation import NavigationEnv
+
+    cfg, data = grids
+    env = NavigationEnv(cfg)
+    env.reset()
+    for step in range(6):  # through the first reset (after step 5)
+        _, _, _, _, info = env.step(t(data["action"][step]))
+        for key in ("occupancy", "visibility"):
+            recorded = data[key][step].reshape(env.n_envs, -1)
+            np.testing.assert_array_equal(recorded, info["final_observation"][key].numpy(), err_msg=f"{key} {step}")
+
+
+def test_hover_visibility_is_monotone():
+    data = collect_rollout(config("grid_maps=true", "scene.kind=forest"), 20, "hover")
+    assert not (data["terminated"] | data["truncated"]).any()
+    vis = np.concatenate([data["initial_visibility"][None, :2], data["visibility"]])
+    assert vis[0].any()
+    assert (vis[1:] >= vis[:-1]).all()  # every visible voxel stays visible
+    np.testing.assert_array_equal(data["occupancy"], np.broadcast_to(data["initial_occupancy"][:2], vis[1:].shape))

@@ -1,0 +1,119 @@
+"""Grid-map throughput: NavigationEnv with camera + occupancy (OGM) + visibility (VGM) maps.
+
+    python bench/grid.py --scene cluttered forest --n-envs 64 256 1024 --steps 100 --repeats 5 [--compile]
+
+Prints one JSON line per (scene, n_envs): median env-steps/s with camera + OGM + VGM, the time per map (the grid
+phase of a step, and its OGM / VGM parts timed on their own, per batch and per env), voxel evaluations per second
+as the paper counts them (n_envs x n_voxels x steps / s, each voxel getting an occupancy and a visibility value),
+and as the reference measured in the same run, the same env with grids off.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import statistics
+import time
+
+import torch
+from sim import sync, timed_run
+
+from mad.envs.navigation import NavigationConfig, NavigationEnv
+from mad.sim.frames import body_rotation, yaw_rotation
+from mad.sim.gridmap import occupancy, update_visibility
+from mad.sim.scene import SceneConfig
+
+
+def throughput(cfg: NavigationConfig, args: argparse.Namespace) -> tuple[NavigationEnv, float, dict[str, float]]:
+    env = NavigationEnv(cfg)
+    env.reset()
+    timed_run(env, args.warmup)
+    median = statistics.median(timed_run(env, args.steps) for _ in range(args.repeats))
+    env.profile = {}
+    timed_run(env, args.steps)
+    phases = {f"{name}_ms": round(1e3 * value / args.steps, 3) for name, value in env.profile.items()}
+    env.profile = None
+    return env, cfg.n_envs * args.steps / median, phases
+
+
+def map_parts(env: NavigationEnv, repeats: int) -> dict[str, float]:
+    """ms per call of the OGM and of the VGM update (current frame + carry-over) on the env's current batch."""
+    state, grid, camera = env.state, env.grid, env.camera
+    frame = yaw_rotation(state.heading)
+    origin, rotation = camera.pose(state.position, body_rotation(state.thrust, state.heading), env.mount)
+    depth, history = env.obs["depth"], env.obs["visibility"]
+    calls = {
+        "ogm_ms": lambda: occupancy(grid, env.scene, state.position, frame),
+        "vgm_ms": lambda: update_visibility(
+            grid, history, state.position, frame, depth, camera, origin, rotation, state.position, frame
+        ),
+    }
+    out = {}
+    for name, call in calls.items():
+        call()
+        times = []
+        for _ in range(repeats):
+            sync(env.device)
+            start = time.perf_counter()
+            call()
+            sync(env.device)
+            times.append(time.perf_counter() - start)
+        out[name] = round(1e3 * statistics.median(times), 3)
+    return out
+
+
+def bench(scene: str, n_envs: int, args: argparse.Namespace) -> dict:
+    base = NavigationConfig(
+        n_envs=n_envs,
+        device=args.device,
+        seed=0,
+        compile=args.compile,
+        scene=SceneConfig(kind=scene, sparsity=args.sparsity),
+        grid_maps=True,
+    )
+    env, steps_per_s, phases = throughput(base, args)
+    with torch.no_grad():
+        parts = map_parts(env, args.repeats)
+    n_voxels = env.grid.n_voxels
+    _, reference, _ = throughput(dataclasses.replace(base, grid_maps=False), args)
+    return {
+        "bench": "grid",
+        "scene": scene,
+        "sparsity": args.sparsity if scene == "forest" else None,
+        "n_envs": n_envs,
+        "device": args.device,
+        "compile": args.compile,
+        "threads": torch.get_num_threads(),
+        "grid_shape": list(env.grid.shape),
+        "voxel_size": env.grid.voxel_size,
+        "env_steps_per_s": round(steps_per_s, 1),
+        "voxel_evaluations_per_s": float(f"{steps_per_s * n_voxels:.4g}"),
+        **phases,
+        **parts,
+        "map_ms_per_env": round((parts["ogm_ms"] + parts["vgm_ms"]) / n_envs, 5),
+        "env_steps_per_s_without_grids": round(reference, 1),
+        "slowdown_vs_without_grids": round(reference / steps_per_s, 2),
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument(
+        "--scene", nargs="+", default=["cluttered", "forest"], choices=["cluttered", "forest", "corridor"]
+    )
+    parser.add_argument("--sparsity", type=float, default=10.0, help="forest sparsity (m^2 per tree)")
+    parser.add_argument("--n-envs", nargs="+", type=int, default=[64, 256, 1024])
+    parser.add_argument("--steps", type=int, default=100)
+    parser.add_argument("--warmup", type=int, default=50, help="untimed steps first (compile, recompiles)")
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    parser.add_argument("--compile", action="store_true", help="torch.compile the camera and grid kernels")
+    args = parser.parse_args()
+    for scene in args.scene:
+        for n_envs in args.n_envs:
+            print(json.dumps(bench(scene, n_envs, args)), flush=True)
+
+
+if __name__ == "__main__":
+    main()
