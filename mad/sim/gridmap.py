@@ -15,7 +15,7 @@ voxel_size)`` on each axis (ix along local x, iy along local y, iz along z) and 
   per-voxel distance is evaluated. Obstacles are culled per tile of columns with their exact local bounding box.
 - :func:`current_visibility`: every pixel gives the segment from the camera centre to its measured point; every
   voxel the segment passes through is marked, the end point's included (exact voxel traversal, Amanatides-Woo
-  with crossing counts, see :func:`_ray_voxels`).
+  with crossing counts, see :func:`_ray_setup_core`).
 - :func:`carry_visibility`: the previous VGM carried into the current frame through 8 anchors per voxel.
 - :func:`update_visibility`: ``VGM_t = current OR carried``. The environment clears the VGM on reset (pass an
   all-false ``previous``, or ``previous & ~reset[:, None]``): a new episode starts with nothing seen.
@@ -26,8 +26,9 @@ face) are resolved by floating-point rounding and may go either way; nothing els
 
 The kernels are plain functions of tensors (fixed-size loops, no data-dependent Python control flow in the hot
 code), so ``Grid(cfg, device, compile=True)`` wraps them with ``torch.compile`` (default ``dynamic=None``): same
-results, several times faster. Only the occupancy culling (``nonzero``) and the row gathers run eagerly between
-its compiled pieces.
+results. What stays eager between the compiled pieces: the occupancy culling (``nonzero``) and row gathers, and
+every index write (``index_put`` / ``index_add``): compiled scatters are slower than the eager ones on CPU.
+Eager mode has its own in-place variant of the visibility walk (:func:`_walk_in_place`).
 """
 
 from __future__ import annotations
@@ -42,8 +43,8 @@ from mad.config import ConfigError, check_interval, check_range
 from mad.sim.camera import Camera
 from mad.sim.scene import Scene
 
-_CARRY_LAYOUT = (8, 6)  # carry-over anchor counters: 8 bits each, 6 per (float64-exact, 48-bit) word
 _TILE = 4  # occupancy culling tiles: 4 x 4 columns
+_CHUNK = 9  # compiled visibility: walk steps per fused kernel
 
 
 @dataclass
@@ -103,8 +104,9 @@ class Grid:
         self._cylinder_fields = wrap(_cylinder_fields)
         self._box_fields = wrap(_box_fields)
         self._occupied = wrap(_occupied)
-        self._visibility = wrap(_visibility_kernel)
-        self._carry = wrap(_carry_kernel)
+        self._ray_setup = wrap(_ray_setup)
+        self._walk_chunk = wrap(_walk_chunk)
+        self._carry = wrap(_carry_counts)
 
     def flat_index(self, ix: Tensor, iy: Tensor, iz: Tensor) -> Tensor:
         """Flat voxel index ``(ix * Y + iy) * Z + iz``."""
@@ -369,13 +371,22 @@ def current_visibility(
         grid.cfg.free_on_no_return,
         grid.ray_steps(camera),
     )
-    if grid.compiled:  # one graph: the walk and the index writes (a plain store loop there)
-        return grid._visibility(*args)
-    return _mark(_ray_voxels(*args, trim=True), n, grid.shape, args[-1])
-
-
-def _visibility_kernel(*args) -> Tensor:
-    return _mark(_ray_voxels(*args, trim=False), args[0].shape[0], args[8], args[-1])
+    steps = args[-1]
+    if not grid.compiled:
+        return _mark(_ray_voxels(*args, trim=True), n, grid.shape, steps)
+    # compiled: the setup, then the walk in chunks of _CHUNK steps (one fused kernel each, state in registers);
+    # the index writes stay eager (compiled stores of scattered bytes from two threads are much slower)
+    chunks = -(-steps // _CHUNK)
+    steps = chunks * _CHUNK  # the padding steps only produce unused slots
+    state, total, constants, slots = grid._ray_setup(*args[:-1], steps)
+    beyond = float(_slot_layout(n, grid.shape, steps)[0])
+    marks = _marks(n, grid.shape, steps, depth.device)
+    marks[slots.reshape(-1)] = True
+    for chunk in range(chunks):
+        step0 = torch.full((), float(chunk * _CHUNK), device=depth.device)
+        state, slots = grid._walk_chunk(state, total, constants, step0, _CHUNK, beyond)
+        marks[slots.reshape(-1)] = True
+    return marks[: n * grid.n_voxels].view(n, grid.n_voxels)
 
 
 def _slot_layout(n: int, shape, steps: int) -> tuple[int, int]:
@@ -386,20 +397,21 @@ def _slot_layout(n: int, shape, steps: int) -> tuple[int, int]:
     return dump + margin, 2 * (dump + margin)
 
 
+def _marks(n: int, shape, steps: int, device) -> Tensor:
+    """All-false marks over every env's voxels and the scratch tail of the unused slots."""
+    return torch.zeros(_slot_layout(n, shape, steps)[1], dtype=torch.bool, device=device)
+
+
 def _mark(voxels: Tensor, n: int, shape, steps: int) -> Tensor:
     """[n, V] bool with True at the flat indices ``voxels`` [steps', n, P]; unused slots (indices from n * V up to
     the scratch size of :func:`_slot_layout`) land in a scratch tail that is dropped."""
     dump = n * math.prod(shape)
-    marks = torch.zeros(_slot_layout(n, shape, steps)[1], dtype=torch.bool, device=voxels.device)
-    flat = voxels.reshape(-1)
-    if torch.compiler.is_compiling():
-        marks[flat] = True
-    else:  # the fastest eager scatter on CPU
-        marks.scatter_(0, flat, torch.ones(1, dtype=torch.bool, device=voxels.device).expand(flat.shape[0]))
+    marks = _marks(n, shape, steps, voxels.device)
+    marks[voxels.reshape(-1)] = True  # index_put_: same-value writes, parallel on CPU
     return marks[:dump].view(n, dump // n)
 
 
-def _ray_voxels(
+def _ray_setup_core(
     depth: Tensor,
     directions: Tensor,
     camera_origin: Tensor,
@@ -412,106 +424,150 @@ def _ray_voxels(
     max_range: float,
     free_on_no_return: bool,
     steps: int,
-    trim: bool = False,
-) -> Tensor:
-    """Global flat voxel indices ``env * V + voxel`` [1 + steps', n, P] (int64) visited by each pixel segment,
-    in walk order; unused slots hold indices in ``[n * V, scratch size)`` (see :func:`_slot_layout`).
+):
+    """Per-ray walk setup: (first flat index [n, P], walk length ``total`` [n, P], constants).
 
     Exact traversal (Amanatides & Woo) in voxel units ``u = (p_local - low) / voxel_size``, with the segment
     ``u(t) = s + t D``, t in [0, 1]:
 
-    1. clip to the grid box: ``[t0, t1]`` by the slab method (an axis with ``D_a = 0`` keeps or rejects all);
+    1. clip to the grid box: ``[t0, t1]`` by the slab method;
     2. first and last voxels ``i0 = floor(u(t0))``, ``i1 = floor(u(t1))``, clamped into the grid (clipped ends
        lie on its faces); the segment crosses exactly ``|i1_a - i0_a|`` planes of axis a in between, so the walk
-       has exactly ``sum_a |i1_a - i0_a|`` steps and ends in ``i1`` whatever the rounding;
-    3. the k-th plane ahead along axis a is crossed at ``first_a + k / |D_a|`` (recomputed from the count k, no
-       accumulated drift); each step moves one voxel along the axis whose next crossing comes first (ties: x, then
-       y, then z). Crossings beyond ``i1`` come after ``t1`` and are never reached within the walk length, except
-       when they coincide with the segment's last crossings to rounding: a segment end on a voxel edge (measure
-       zero, like every tie here).
+       has exactly ``total = sum_a |i1_a - i0_a|`` steps and ends in ``i1`` whatever the rounding;
+    3. (the walk) the k-th plane ahead along axis a is crossed at ``first_a + k / |D_a|`` (recomputed from the
+       count k, no accumulated drift); each step moves one voxel along the axis whose next crossing comes first
+       (ties: x, then y, then z). Crossings beyond ``i1`` come after ``t1`` and are never reached within the walk
+       length, except when they coincide with the segment's last crossings to rounding: a segment end on a voxel
+       edge (measure zero, like every tie here).
 
-    ``steps`` is a static bound on the walk length; with ``trim`` (eager only) the loop stops at the longest walk
-    of the batch. The walk keeps indices as exact integers in float32 (float64 for huge batches).
+    Everything is elementwise on [n, P] tensors (per-axis structure of arrays, 0 / 1 float masks instead of
+    booleans and ``where``). An axis the segment does not move along (``|D_a| < 1e-20``) gets ``D_a = 1e-20``:
+    its crossings come at t ~ 1e20, i.e. never, and every division stays finite. Indices are exact integers in
+    float32 (float64 for huge batches) until the int64 slots. ``steps`` is the static walk-length bound.
     """
     n = depth.shape[0]
     nx, ny, nz = shape
-    n_voxels = nx * ny * nz
-    device = depth.device
-    size = torch.tensor([float(nx), float(ny), float(nz)], device=device)
-    low_t = torch.tensor(low, device=device, dtype=depth.dtype)
+    sizes, strides = (nx, ny, nz), (ny * nz, nz, 1)
+    scratch = _slot_layout(n, shape, steps)[1]
+    index_type = depth.dtype if scratch < 2**24 else torch.float64  # exact integers up to the scratch size
+    depth = torch.nan_to_num(depth, nan=-1.0)  # NaN or negative: an invalid pixel, marks nothing
+    valid = _mask(torch.ge, depth, 0.0)
+    if not free_on_no_return:
+        valid = valid * _mask(torch.lt, depth, max_range)
+    length = depth.clamp(0.0, max_range) * (1.0 / voxel_size)
     local_from_camera = torch.einsum("nji,njk->nik", local_rotation, camera_rotation)
     start = torch.einsum("nji,nj->ni", local_rotation, camera_origin - position)
-    s = ((start - low_t) / voxel_size)[:, None, :]  # [n, 1, 3] voxel units
-    depth = torch.nan_to_num(depth, nan=-1.0)  # NaN or negative: an invalid pixel, marks nothing
-    valid = (depth >= 0) if free_on_no_return else (depth >= 0) & (depth < max_range)
-    length = depth.clamp(0.0, max_range) / voxel_size
-    ray = torch.einsum("pk,nik->npi", directions, local_from_camera)  # [n, P, 3] local frame
-    d = ray * length[..., None]  # [n, P, 3] segment vector, voxel units
+    pixel = [c.contiguous() for c in directions.unbind(-1)]  # [P] camera-frame components
+    axes = []
+    for a in range(3):
+        m = local_from_camera[:, a]  # [n, 3]: row a of local_from_camera
+        d = (m[:, 0:1] * pixel[0] + m[:, 1:2] * pixel[1] + m[:, 2:3] * pixel[2]) * length  # [n, P] voxel units
+        d = torch.addcmul(d, _mask(torch.lt, d.abs(), 1e-20), 1e-20 - d)  # no (near-)zero components
+        inv = 1.0 / d
+        s_a = ((start[:, a] - low[a]) / voxel_size)[:, None]  # [n, 1]
+        t_low, t_high = -s_a * inv, (sizes[a] - s_a) * inv
+        axes.append((d, inv, s_a, torch.minimum(t_low, t_high), torch.maximum(t_low, t_high)))
+    t0 = torch.maximum(torch.maximum(axes[0][3], axes[1][3]), axes[2][3]).clamp_min(0.0)
+    t1 = torch.minimum(torch.minimum(axes[0][4], axes[1][4]), axes[2][4]).clamp_max(1.0)
+    hit = valid * _mask(torch.le, t0, t1)
+    t0, t1 = t0.clamp_max(1.0), t1.clamp_min(0.0)  # unchanged where hit; finite elsewhere
+    first, gap, step_along, total, index = [], [], [], None, None
+    for a, (d, inv, s_a, _, _) in enumerate(axes):
+        i0 = torch.floor(torch.addcmul(s_a, t0, d)).clamp(0.0, sizes[a] - 1.0)
+        i1 = torch.floor(torch.addcmul(s_a, t1, d)).clamp(0.0, sizes[a] - 1.0)
+        forward = _mask(torch.gt, d, 0.0)
+        first.append((i0 + forward - s_a) * inv)  # time of the first plane ahead
+        gap.append(inv.abs())
+        step_along.append(((2.0 * strides[a]) * forward - strides[a]).to(index_type))  # +- stride
+        count = (i1 - i0).abs()
+        total = count if total is None else total + count
+        index = i0 * strides[a] if index is None else index + i0 * strides[a]
+    total = hit * (total + 1.0) - 1.0  # steps after the first voxel; -1: nothing to mark
+    env = torch.arange(n, device=depth.device, dtype=index_type)[:, None] * (nx * ny * nz)
+    index = env + index.to(index_type)  # [n, P]
+    stride_z = step_along[2]
+    constants = (*first, *gap, stride_z, step_along[0] - stride_z, step_along[1] - stride_z)
+    return index, total, constants
 
-    # 1. clip to [0, size] per axis
-    moving = d != 0
-    t_low = (0.0 - s) / d
-    t_high = (size - s) / d
-    inside = (s >= 0) & (s <= size)
-    enter = torch.where(moving, torch.minimum(t_low, t_high), torch.where(inside, -math.inf, math.inf))
-    leave = torch.where(moving, torch.maximum(t_low, t_high), torch.where(inside, math.inf, -math.inf))
-    t0 = enter.amax(-1).clamp_min(0.0)
-    t1 = leave.amin(-1).clamp_max(1.0)
-    hit = valid & (t0 <= t1)
-    # 2. end voxels and walk length
-    top = size - 1
-    t0, t1 = t0.clamp(0.0, 1.0), t1.clamp(0.0, 1.0)  # unchanged where hit; finite elsewhere
-    i0 = torch.minimum(torch.floor(s + t0[..., None] * d).clamp_min(0.0), top)
-    i1 = torch.minimum(torch.floor(s + t1[..., None] * d).clamp_min(0.0), top)
-    total = torch.where(hit, (i1 - i0).abs().sum(-1), -1.0)  # steps after the first voxel; -1: nothing to mark
-    offset, scratch = _slot_layout(n, shape, steps)
-    beyond = float(offset)  # slots past the walk's end go to index + beyond, in [dump, scratch)
-    index_type = d.dtype if scratch < 2**24 else torch.float64  # exact integers
-    env = torch.arange(n, device=device, dtype=index_type)[:, None] * n_voxels
-    index = env + ((i0[..., 0] * ny + i0[..., 1]) * nz + i0[..., 2]).to(index_type)  # [n, P]
-    forward = d > 0
-    strides = torch.tensor([ny * nz, nz, 1], device=device, dtype=index_type)
-    stride_x, stride_y, stride_z = torch.where(forward, strides, -strides).unbind(-1)
-    # crossing times of the planes ahead: first + k * gap (a large constant along an axis the segment does not move
-    # on; everything stays finite, so the arithmetic below never meets inf - inf)
-    first = torch.where(moving, (i0 + forward.to(d.dtype) - s) / d, 4.0)
-    gap = torch.where(moving, (1.0 / d.abs()).clamp(max=1e30), 0.0)
-    first_x, first_y, first_z = (x.contiguous() for x in first.unbind(-1))
-    gap_x, gap_y, gap_z = (x.contiguous() for x in gap.unbind(-1))
-    delta_x, delta_y = stride_x - stride_z, stride_y - stride_z
+
+def _ray_voxels(*args, trim: bool = False) -> Tensor:
+    """Global flat voxel indices ``env * V + voxel`` [1 + steps', n, P] (int64) visited by each pixel segment,
+    in walk order (the arguments of :func:`_ray_setup`); unused slots hold indices in ``[n * V, scratch size)``
+    (see :func:`_slot_layout`). With ``trim`` (eager only) the walk stops at the longest walk of the batch."""
+    steps = args[-1]
+    index, total, constants = _ray_setup_core(*args)
     if trim:
         steps = min(steps, int(total.max().clamp_min(0.0)))
-    # 3. the walk: one voxel along the axis whose next crossing comes first (ties: x, then y, then z), with 0 / 1
-    # float masks (pure arithmetic: fuses when compiled, and avoids slow bool kernels in eager mode)
-    t_x, t_y, t_z = first_x, first_y, first_z
-    k_x, k_y = torch.zeros_like(t_x), torch.zeros_like(t_y)
-    compiling = torch.compiler.is_compiling()
-    out = [] if compiling else torch.empty(steps + 1, n, depth.shape[1], dtype=torch.int64, device=device)
+    return _walk_in_place(index, total, constants, steps, float(_slot_layout(index.shape[0], args[8], args[-1])[0]))
+
+
+def _ray_setup(*args):
+    """Compiled entry: (walk state, total, constants, slots of step 0 [1, n, P])."""
+    index, total, constants = _ray_setup_core(*args)
+    beyond = float(_slot_layout(index.shape[0], args[8], args[-1])[0])
+    state = (*constants[:3], torch.zeros_like(total), torch.zeros_like(total), index)  # t_x, t_y, t_z, k_x, k_y
+    return state, total, constants, (index + (total <= -1.0).to(index.dtype) * beyond).long()[None]
+
+
+def _walk_chunk(state, total, constants, step0: Tensor, chunk: int, beyond: float):
+    """``chunk`` steps of the traversal loop as plain functional tensor code (for torch.compile: one fused
+    elementwise kernel): (new state, slots [chunk, n, P] int64) for steps ``step0 + 1 .. step0 + chunk``."""
+    first_x, first_y, first_z, gap_x, gap_y, gap_z, stride_z, delta_x, delta_y = constants
+    t_x, t_y, t_z, k_x, k_y, index = state
+    out = []
+    for j in range(1, chunk + 1):
+        step = step0 + j
+        x_before_y, y_before_z = (t_x <= t_y).to(t_x.dtype), (t_y <= t_z).to(t_x.dtype)
+        x_first = x_before_y * (t_x <= t_z).to(t_x.dtype)
+        y_first = y_before_z - y_before_z * x_before_y  # (1 - [x <= y]) [y <= z]
+        index = index + stride_z + x_first * delta_x + y_first * delta_y
+        k_x = k_x + x_first
+        k_y = k_y + y_first
+        t_x = first_x + k_x * gap_x
+        t_y = first_y + k_y * gap_y
+        t_z = first_z + (step - k_x - k_y) * gap_z
+        out.append(index + (total <= step - 1.0).to(index.dtype) * beyond)  # beyond the walk: >= n * V
+    return (t_x, t_y, t_z, k_x, k_y, index), torch.stack(out, 0).long()
+
+
+def _walk_in_place(index, total, constants, steps: int, beyond: float) -> Tensor:
+    """The loop of :func:`_walk_chunk` for eager mode, all steps into one [1 + steps, n, P] int64 tensor:
+    preallocated buffers, in-place and ``out=`` ops only (fresh large tensors cost page faults on CPU),
+    comparisons written straight into float buffers."""
+    first_x, first_y, first_z, gap_x, gap_y, gap_z, stride_z, delta_x, delta_y = constants
+    first = (first_x, first_y, first_z)
+    t_x, t_y, t_z = (f.clone() for f in first)
+    k_x, k_y, k_z = (torch.zeros_like(t_x) for _ in range(3))
+    x_before_y, y_before_z, x_before_z, x_first, y_first = (torch.empty_like(t_x) for _ in range(5))
+    index = index.clone()
+    slot = torch.empty_like(index)
+    out = torch.empty(steps + 1, *index.shape, dtype=torch.int64, device=index.device)
     for step in range(steps + 1):
         if step:
-            x_before_y, y_before_z = _less_equal(t_x, t_y), _less_equal(t_y, t_z)
-            x_first = x_before_y * _less_equal(t_x, t_z)
-            y_first = torch.addcmul(y_before_z, y_before_z, x_before_y, value=-1.0)  # (1 - [x <= y]) [y <= z]
-            index = torch.addcmul(torch.addcmul(index + stride_z, x_first, delta_x), y_first, delta_y)
-            k_x = k_x + x_first
-            k_y = k_y + y_first
-            t_x = torch.addcmul(first_x, k_x, gap_x)
-            t_y = torch.addcmul(first_y, k_y, gap_y)
-            t_z = torch.addcmul(first_z, step - k_x - k_y, gap_z)
-        slot = torch.add(index, _less_equal(total, step - 1.0), alpha=beyond)  # beyond the walk: >= dump
-        if compiling:
-            out.append(slot)
-        else:
-            out[step].copy_(slot)  # straight to int64, no stacked float copy
-    return torch.stack(out, 0).long() if compiling else out  # [1 + steps, n, P]
+            torch.le(t_x, t_y, out=x_before_y)
+            torch.le(t_y, t_z, out=y_before_z)
+            torch.le(t_x, t_z, out=x_before_z)
+            torch.mul(x_before_y, x_before_z, out=x_first)
+            torch.addcmul(y_before_z, y_before_z, x_before_y, value=-1.0, out=y_first)
+            index.add_(stride_z).addcmul_(x_first, delta_x).addcmul_(y_first, delta_y)
+            k_x.add_(x_first)
+            k_y.add_(y_first)
+            k_z.add_(1.0).sub_(x_first).sub_(y_first)
+            torch.addcmul(first_x, k_x, gap_x, out=t_x)
+            torch.addcmul(first_y, k_y, gap_y, out=t_y)
+            torch.addcmul(first_z, k_z, gap_z, out=t_z)
+        torch.le(total, step - 1.0, out=slot)
+        torch.add(index, slot, alpha=beyond, out=slot)
+        out[step].copy_(slot)
+    return out
 
 
-def _less_equal(a: Tensor, b: Tensor) -> Tensor:
-    """``a <= b`` as 0. / 1. in a's dtype. Eager mode writes the comparison straight into a float tensor (several
-    times faster on CPU than a bool result and a conversion); compiled code fuses either way."""
+def _mask(compare, a: Tensor, b) -> Tensor:
+    """``compare(a, b)`` as 0. / 1. in a's dtype. Eager mode writes the comparison straight into a float tensor
+    (several times faster on CPU than a bool result and a conversion); compiled code fuses either way."""
     if torch.compiler.is_compiling():
-        return (a <= b).to(a.dtype)
-    return torch.le(a, b, out=torch.empty_like(a))
+        return compare(a, b).to(a.dtype)
+    return compare(a, b, out=torch.empty_like(a))
 
 
 # ------------------------------------------------------------------------------------------------ carry-over
@@ -532,30 +588,25 @@ def carry_visibility(
     ``previous`` exactly (anchors sit a quarter voxel away from every face).
 
     Both frames are yaw-only, so the motion is a planar rigid motion plus a vertical shift: the two z anchors of
-    level iz land at levels ``iz + s`` for two shifts s common to the whole env, and the 4 (x, y) anchors of a
-    column land in columns independent of z. Per anchor column the kernel sums the shifted column masks into
-    8-bit per-level counters (:func:`_carry_fields`), which one ``index_add`` accumulates per destination column;
-    a level is visible where its counter is non-zero. At most 2 x 9 anchors land in a cell (a convex region of
-    area A and perimeter P holds at most A + P / 2 + 1 points of the unit lattice: here the square of side 2
-    against the anchors' half-voxel lattice), so the counters never overflow; float64 keeps them exact.
+    level iz land at levels ``iz + s`` for two shifts s common to the whole env, and each of the 4 (x, y) anchors
+    of a column lands in one column, the same for every level. So the kernel shifts each column's levels by the
+    two shifts and adds them (per-level anchor counts, uint8), and ``index_add`` sums those rows into the
+    destination column of each (x, y) anchor; a level is visible where its count is non-zero (at most 2 x 9
+    anchors land in a cell, so uint8 never overflows).
     """
-    return grid._carry(
+    counts, dest = grid._carry(
         previous, previous_position, previous_rotation, position, rotation, grid.low, grid.voxel_size, grid.shape
     )
-
-
-def _carry_kernel(previous, previous_position, previous_rotation, position, rotation, low, voxel_size, shape):
-    dest, fields = _carry_fields(
-        previous, previous_position, previous_rotation, position, rotation, low, voxel_size, shape
-    )
     n = previous.shape[0]
-    nx, ny, nz = shape
-    acc = torch.zeros(n * nx * ny + 1, fields.shape[-1], dtype=fields.dtype, device=fields.device)
-    acc = acc.index_add(0, dest, fields)
-    return _nonzero_levels(acc[:-1], nz, *_CARRY_LAYOUT).view(n, nx * ny * nz)
+    nx, ny, nz = grid.shape
+    words = counts.view(torch.int64)  # 8 byte counters per word: sums never carry (counts <= 18)
+    acc = torch.zeros(n * nx * ny + 1, words.shape[1], dtype=torch.int64, device=counts.device)
+    for anchor in range(4):
+        acc.index_add_(0, dest[anchor], words)
+    return (acc[:-1].view(torch.uint8)[:, :nz] != 0).view(n, grid.n_voxels)
 
 
-def _carry_fields(
+def _carry_counts(
     previous: Tensor,
     previous_position: Tensor,
     previous_rotation: Tensor,
@@ -565,43 +616,40 @@ def _carry_fields(
     voxel_size: float,
     shape,
 ) -> tuple[Tensor, Tensor]:
-    """(destination column ``env * X * Y + ix * Y + iy``, or the dump ``n * X * Y``, [n * X * 2 * Y * 2]; per-level
-    anchor counts in 8-bit counters of float64 words [n * X * 2 * Y * 2, words]) of every (x, y) anchor."""
+    """(per-level anchor counts of each previous column after the vertical shift [n * X * Y, Z'] uint8, zero
+    padded to Z' = a multiple of 8 levels; destination column ``env * X * Y + ix * Y + iy`` of each of its 4
+    (x, y) anchors, or the dump ``n * X * Y``, [4, n * X * Y] int64)."""
     nx, ny, nz = shape
     n = previous.shape[0]
     device, dtype = position.device, position.dtype
-    bits, per_word = _CARRY_LAYOUT
-    words = -(-nz // per_word)
     current_from_previous = torch.einsum("nji,njk->nik", rotation, previous_rotation)
     shift = torch.einsum("nji,nj->ni", rotation, previous_position - position)  # previous origin, current frame
-    # z: the anchors of level iz sit at iz + 0.5 -+ 0.25 (voxel units) and land at iz + floor(0.25 + move), resp.
-    # iz + floor(0.75 + move): a shift common to the whole env
+    # z: the anchors of level iz sit at iz + 0.5 -+ 0.25 (voxel units) and land at levels iz + floor(0.25 + move)
+    # and iz + floor(0.75 + move): counts = column @ W with W[iz, z'] = [z' = iz + s_1] + [z' = iz + s_2]
     move = shift[:, 2] / voxel_size
-    level_shift = torch.stack([torch.floor(0.25 + move), torch.floor(0.75 + move)], -1)  # [n, 2]
+    padded = -(-nz // 8) * 8
     levels = torch.arange(nz, device=device, dtype=dtype)
-    target = levels[None, :, None] + level_shift[:, None, :]  # [n, Z, 2] destination level of each z anchor
-    keep = (target >= 0) & (target < nz)
-    target = target.clamp(0, nz - 1)
-    word = torch.floor(target / per_word)
-    unit = torch.where(keep, _pow2(bits * (target - word * per_word)), 0.0)  # float64
-    onehot = word[..., None] == torch.arange(words, device=device, dtype=dtype)  # [n, Z, 2, words]
-    weight = torch.where(onehot, unit[..., None], 0.0).sum(2)  # [n, Z, words]
-    fields = torch.bmm(previous.view(n, nx * ny, nz).to(torch.float64), weight)  # [n, X * Y, words], exact
+    targets = torch.arange(padded, device=device, dtype=dtype)
+    weight = None
+    for quarter in (0.25, 0.75):
+        lands = levels[None, :, None] + torch.floor(quarter + move)[:, None, None] == targets  # [n, Z, Z']
+        part = (lands & (targets < nz)).to(dtype)
+        weight = part if weight is None else weight + part
+    counts = torch.bmm(previous.view(n, nx * ny, nz).to(dtype), weight).to(torch.uint8)  # [n, X * Y, Z'], exact
     # x, y: anchor offsets -+ voxel_size / 4 around the centres, moved by the planar rigid motion (voxel units)
-    quarter = torch.tensor([-0.25, 0.25], device=device, dtype=dtype)
-    ax = low[0] + (torch.arange(nx, device=device, dtype=dtype)[:, None] + 0.5 + quarter) * voxel_size  # [X, 2]
-    ay = low[1] + (torch.arange(ny, device=device, dtype=dtype)[:, None] + 0.5 + quarter) * voxel_size  # [Y, 2]
+    quarters = torch.tensor([-0.25, 0.25], device=device, dtype=dtype)
+    ax = low[0] + (torch.arange(nx, device=device, dtype=dtype)[:, None] + 0.5 + quarters) * voxel_size  # [X, 2]
+    ay = low[1] + (torch.arange(ny, device=device, dtype=dtype)[:, None] + 0.5 + quarters) * voxel_size  # [Y, 2]
     r = current_from_previous[:, :2, :2, None, None] / voxel_size  # [n, 2, 2, 1, 1]
     offset = ((shift[:, :2] - torch.tensor(low[:2], device=device, dtype=dtype)) / voxel_size)[..., None, None]
-    from_x = r[:, :, 0] * ax + offset  # [n, 2 (new axis), X, 2]
-    from_y = r[:, :, 1] * ay  # [n, 2, Y, 2]
-    cell = torch.floor(from_x[..., None, None] + from_y[:, :, None, None])  # [n, 2, X, 2, Y, 2]
+    from_x = (r[:, :, 0] * ax + offset).permute(0, 1, 3, 2)  # [n, 2 (new axis), 2 (x anchor), X]
+    from_y = (r[:, :, 1] * ay).permute(0, 1, 3, 2)  # [n, 2, 2 (y anchor), Y]
+    cell = torch.floor(from_x[:, :, :, None, :, None] + from_y[:, :, None, :, None, :])  # [n, 2, 2, 2, X, Y]
     cell_x, cell_y = cell.unbind(1)
-    ok = (cell_x >= 0) & (cell_x < nx) & (cell_y >= 0) & (cell_y < ny)  # [n, X, 2, Y, 2]
+    ok = (cell_x >= 0) & (cell_x < nx) & (cell_y >= 0) & (cell_y < ny)  # [n, 2, 2, X, Y]
     env = torch.arange(n, device=device, dtype=dtype).reshape(n, 1, 1, 1, 1) * (nx * ny)
-    dest = torch.where(ok, env + cell_x * ny + cell_y, n * nx * ny).reshape(-1).long()
-    fields = fields.view(n, nx, 1, ny, 1, words).expand(n, nx, 2, ny, 2, words).reshape(-1, words)
-    return dest, fields
+    dest = torch.where(ok, env + cell_x * ny + cell_y, n * nx * ny).long()
+    return counts.reshape(n * nx * ny, padded), dest.permute(1, 2, 0, 3, 4).reshape(4, n * nx * ny)
 
 
 @torch.no_grad()

@@ -22,8 +22,10 @@ from mad.sim.geometry import Boxes, Cylinders, Spheres
 from mad.sim.gridmap import (
     Grid,
     GridConfig,
+    _ray_setup,
     _ray_voxels,
     _slot_layout,
+    _walk_chunk,
     carry_visibility,
     current_visibility,
     occupancy,
@@ -298,7 +300,6 @@ def test_current_visibility_is_exact_per_segment(kind, seed, cfg):
         camera.cfg.max_range,
         True,
         steps,
-        False,
     )
     assert voxels.shape == (steps + 1, n, 9 * 16)  # [step, env, pixel]
     voxels = voxels.permute(1, 2, 0)
@@ -326,6 +327,25 @@ def test_current_visibility_is_exact_per_segment(kind, seed, cfg):
         assert torch.equal(visible[e], per_ray.any(0))
         assert visible[e].sum() > 30
     assert ties <= 4
+
+
+def test_compiled_walk_matches_eager_walk():
+    """The functional, chunked walk of the compiled path (run eagerly here) equals the in-place eager walk."""
+    camera = Camera(CameraConfig(height=6, width=8))
+    grid = Grid(GridConfig())
+    n = 3
+    _, position, local_rotation, origin, camera_rotation, depth = _random_views("cluttered", n, 15, camera)
+    args = [depth.reshape(n, -1), camera.pixel_directions, origin, camera_rotation, position, local_rotation]
+    args += [grid.low, grid.voxel_size, grid.shape, camera.cfg.max_range, True]
+    chunk, chunks = 5, -(-grid.ray_steps(camera) // 5)
+    steps = chunk * chunks
+    state, total, constants, first_slots = _ray_setup(*args, steps)
+    beyond = float(_slot_layout(n, grid.shape, steps)[0])
+    slots = [first_slots]
+    for i in range(chunks):
+        state, more = _walk_chunk(state, total, constants, torch.tensor(float(i * chunk)), chunk, beyond)
+        slots.append(more)
+    assert torch.equal(torch.cat(slots), _ray_voxels(*args, steps))
 
 
 def test_visibility_marks_corner_cuts():
