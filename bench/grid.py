@@ -12,12 +12,11 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import statistics
 import time
 
 import torch
-from sim import sync, timed_run
+from sim import run_cli, sync, timed_run
 
 from mad.envs.navigation import NavigationConfig, NavigationEnv
 from mad.sim.frames import body_rotation, yaw_rotation
@@ -97,23 +96,5 @@ def bench(scene: str, n_envs: int, args: argparse.Namespace) -> dict:
     }
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument(
-        "--scene", nargs="+", default=["cluttered", "forest"], choices=["cluttered", "forest", "corridor"]
-    )
-    parser.add_argument("--sparsity", type=float, default=10.0, help="forest sparsity (m^2 per tree)")
-    parser.add_argument("--n-envs", nargs="+", type=int, default=[64, 256, 1024])
-    parser.add_argument("--steps", type=int, default=100)
-    parser.add_argument("--warmup", type=int, default=50, help="untimed steps first (compile, recompiles)")
-    parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
-    parser.add_argument("--compile", action="store_true", help="torch.compile the camera and grid kernels")
-    args = parser.parse_args()
-    for scene in args.scene:
-        for n_envs in args.n_envs:
-            print(json.dumps(bench(scene, n_envs, args)), flush=True)
-
-
 if __name__ == "__main__":
-    main()
+    run_cli(__doc__, bench)

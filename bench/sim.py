@@ -136,8 +136,9 @@ def bench(scene: str, n_envs: int, args: argparse.Namespace) -> dict:
     }
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def run_cli(doc: str, bench_one) -> None:
+    """The command line shared by the benchmark scripts: one JSON line per (scene, n_envs)."""
+    parser = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument(
         "--scene", nargs="+", default=["cluttered", "forest"], choices=["cluttered", "forest", "corridor"]
     )
@@ -147,12 +148,12 @@ def main() -> None:
     parser.add_argument("--warmup", type=int, default=50, help="untimed steps first (compile, recompiles)")
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
-    parser.add_argument("--compile", action="store_true", help="torch.compile the camera kernels")
+    parser.add_argument("--compile", action="store_true", help="torch.compile the simulator (and grid) kernels")
     args = parser.parse_args()
     for scene in args.scene:
         for n_envs in args.n_envs:
-            print(json.dumps(bench(scene, n_envs, args)), flush=True)
+            print(json.dumps(bench_one(scene, n_envs, args)), flush=True)
 
 
 if __name__ == "__main__":
-    main()
+    run_cli(__doc__, bench)
