@@ -13,10 +13,9 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import statistics
-import time
 
 import torch
-from sim import run_cli, sync, timed_run
+from sim import median_ms, run_cli, run_header, timed_run
 
 from mad.envs.navigation import NavigationConfig, NavigationEnv
 from mad.sim.frames import body_rotation, yaw_rotation
@@ -48,18 +47,7 @@ def map_parts(env: NavigationEnv, repeats: int) -> dict[str, float]:
             grid, history, state.position, frame, depth, camera, origin, rotation, state.position, frame
         ),
     }
-    out = {}
-    for name, call in calls.items():
-        call()
-        times = []
-        for _ in range(repeats):
-            sync(env.device)
-            start = time.perf_counter()
-            call()
-            sync(env.device)
-            times.append(time.perf_counter() - start)
-        out[name] = round(1e3 * statistics.median(times), 3)
-    return out
+    return {name: round(median_ms(call, env.device, repeats), 3) for name, call in calls.items()}
 
 
 def bench(scene: str, n_envs: int, args: argparse.Namespace) -> dict:
@@ -77,13 +65,7 @@ def bench(scene: str, n_envs: int, args: argparse.Namespace) -> dict:
     n_voxels = env.grid.n_voxels
     _, reference, _ = throughput(dataclasses.replace(base, grid_maps=False), args)
     return {
-        "bench": "grid",
-        "scene": scene,
-        "sparsity": args.sparsity if scene == "forest" else None,
-        "n_envs": n_envs,
-        "device": args.device,
-        "compile": args.compile,
-        "threads": torch.get_num_threads(),
+        **run_header("grid", scene, n_envs, args),
         "grid_shape": list(env.grid.shape),
         "voxel_size": env.grid.voxel_size,
         "env_steps_per_s": round(steps_per_s, 1),

@@ -75,6 +75,32 @@ def split_physics(env: NavigationEnv, steps: int) -> dict[str, float]:
     return out
 
 
+def run_header(name: str, scene: str, n_envs: int, args: argparse.Namespace) -> dict:
+    """The fields that identify a benchmark line."""
+    return {
+        "bench": name,
+        "scene": scene,
+        "sparsity": args.sparsity if scene == "forest" else None,
+        "n_envs": n_envs,
+        "device": args.device,
+        "compile": args.compile,
+        "threads": torch.get_num_threads(),
+    }
+
+
+def median_ms(call, device: torch.device, repeats: int) -> float:
+    """Median wall time of ``call()`` in ms over ``repeats`` runs, after one untimed call."""
+    call()
+    times = []
+    for _ in range(repeats):
+        sync(device)
+        start = time.perf_counter()
+        call()
+        sync(device)
+        times.append(time.perf_counter() - start)
+    return 1e3 * statistics.median(times)
+
+
 def sync(device: torch.device) -> None:
     if device.type == "cuda":
         torch.cuda.synchronize(device)
@@ -109,22 +135,9 @@ def bench(scene: str, n_envs: int, args: argparse.Namespace) -> dict:
     env.profile = None
     phases.update(split_physics(env, args.steps))
     with torch.no_grad():
-        brute = []
-        for _ in range(3):
-            sync(env.device)
-            start = time.perf_counter()
-            brute_force_render(env)
-            sync(env.device)
-            brute.append(time.perf_counter() - start)
-    brute_ms = 1e3 * statistics.median(brute)
+        brute_ms = median_ms(lambda: brute_force_render(env), env.device, 3)
     return {
-        "bench": "sim",
-        "scene": scene,
-        "sparsity": args.sparsity if scene == "forest" else None,
-        "n_envs": n_envs,
-        "device": args.device,
-        "compile": args.compile,
-        "threads": torch.get_num_threads(),
+        **run_header("sim", scene, n_envs, args),
         "steps": args.steps,
         "repeats": args.repeats,
         "env_steps_per_s": round(n_envs * args.steps / median, 1),
