@@ -149,8 +149,9 @@ def bench(scene: str, n_envs: int, args: argparse.Namespace) -> dict:
     }
 
 
-def run_cli(doc: str, bench_one) -> None:
-    """The command line shared by the benchmark scripts: one JSON line per (scene, n_envs)."""
+def run_cli(doc: str, bench_one, add_arguments=None) -> None:
+    """The command line shared by the benchmark scripts: one JSON line per (scene, n_envs); ``add_arguments``
+    (a function of the parser) adds a script's own options."""
     parser = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument(
         "--scene", nargs="+", default=["cluttered", "forest"], choices=["cluttered", "forest", "corridor"]
@@ -162,6 +163,8 @@ def run_cli(doc: str, bench_one) -> None:
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--compile", action="store_true", help="torch.compile the simulator (and grid) kernels")
+    if add_arguments is not None:
+        add_arguments(parser)
     args = parser.parse_args()
     for scene in args.scene:
         for n_envs in args.n_envs:

@@ -39,12 +39,13 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from mad.config import ConfigError, check_interval, check_range
+from mad.config import ConfigError, check_choice, check_interval, check_range
 from mad.sim.camera import Camera
 from mad.sim.scene import Scene
 
 _TILE = 4  # occupancy culling tiles: 4 x 4 columns
 _CHUNK = 9  # compiled visibility: walk steps per fused kernel
+BACKENDS = ("auto", "torch", "numba")
 
 
 @dataclass
@@ -54,9 +55,11 @@ class GridConfig:
     z_range: tuple[float, float] = (-2.0, 2.0)  # local z extent (m), up
     voxel_size: float = 0.4  # cube side (m)
     free_on_no_return: bool = True  # pixels with no return mark free space up to the range limit
+    backend: str = "auto"  # visibility kernels: "torch", "numba" (CPU) or "auto" (numba on CPU, torch elsewhere)
 
     def __post_init__(self) -> None:
         check_range("grid.voxel_size", self.voxel_size, 1e-3, 100.0)
+        check_choice("grid.backend", self.backend, BACKENDS)
         if not isinstance(self.free_on_no_return, bool):
             raise ConfigError(f"grid.free_on_no_return must be true or false, got {self.free_on_no_return!r}")
         for name in ("x_range", "y_range", "z_range"):
@@ -97,6 +100,8 @@ class Grid:
         )
         cx, cy, cz = torch.meshgrid(*self.axis_centers, indexing="ij")
         self.centers = torch.stack([cx, cy, cz], -1).reshape(-1, 3)
+        self.backend = _resolve_backend(cfg, self.device)
+        self.anchor_x, self.anchor_y = _anchor_axes(self.low, self.voxel_size, self.shape, self.device)
         self.compiled = compile
         wrap = torch.compile if compile else (lambda fn: fn)
         self._tiles = wrap(_tiles)
@@ -105,6 +110,7 @@ class Grid:
         self._box_fields = wrap(_box_fields)
         self._occupied = wrap(_occupied)
         self._ray_setup = wrap(_ray_setup)
+        self._ray_setup_core = wrap(_ray_setup_core)
         self._walk_chunk = wrap(_walk_chunk)
         self._carry = wrap(_carry_counts)
 
@@ -131,6 +137,21 @@ class Grid:
         length = camera.max_ray_length / self.voxel_size * (1 + 1e-5)
         x, y, z = self.shape
         return max(0, min(x + y + z - 3, math.floor(math.sqrt(3.0) * length) + 3))
+
+
+def _resolve_backend(cfg: GridConfig, device: torch.device) -> str:
+    """The visibility backend for ``device``: numba kernels on CPU (``auto``), torch elsewhere."""
+    if cfg.backend == "torch" or (cfg.backend == "auto" and device.type != "cpu"):
+        return "torch"
+    from mad.sim.gridmap_cpu import MAX_LEVELS
+
+    if device.type != "cpu":
+        raise ConfigError(f"grid.backend=numba runs on CPU only, the device is {device}; use auto or torch")
+    if cfg.shape[2] > MAX_LEVELS:
+        if cfg.backend == "numba":
+            raise ConfigError(f"grid.backend=numba supports at most {MAX_LEVELS} levels, the grid has {cfg.shape[2]}")
+        return "torch"
+    return "numba"
 
 
 # --------------------------------------------------------------------------------------------------- occupancy
@@ -372,6 +393,11 @@ def current_visibility(
         grid.ray_steps(camera),
     )
     steps = args[-1]
+    if grid.backend == "numba":
+        from mad.sim.gridmap_cpu import mark_segments
+
+        index, total, constants = grid._ray_setup_core(*args)
+        return mark_segments(index, total, constants, grid.n_voxels)
     if not grid.compiled:
         return _mark(_ray_voxels(*args, trim=True), n, grid.shape, steps)
     # compiled: the setup, then the walk in chunks of _CHUNK steps (one fused kernel each, state in registers);
@@ -594,6 +620,11 @@ def carry_visibility(
     destination column of each (x, y) anchor; a level is visible where its count is non-zero (at most 2 x 9
     anchors land in a cell, so uint8 never overflows).
     """
+    if grid.backend == "numba":
+        from mad.sim.gridmap_cpu import carry_columns
+
+        frame = _carry_frame(previous_position, previous_rotation, position, rotation, grid.low, grid.voxel_size)
+        return carry_columns(previous, *frame, grid.anchor_x, grid.anchor_y, grid.shape)
     counts, dest = grid._carry(
         previous, previous_position, previous_rotation, position, rotation, grid.low, grid.voxel_size, grid.shape
     )
@@ -604,6 +635,28 @@ def carry_visibility(
     for anchor in range(4):
         acc.index_add_(0, dest[anchor], words)
     return (acc[:-1].view(torch.uint8)[:, :nz] != 0).view(n, grid.n_voxels)
+
+
+def _carry_frame(
+    previous_position: Tensor, previous_rotation: Tensor, position: Tensor, rotation: Tensor, low, voxel_size: float
+) -> tuple[Tensor, Tensor, Tensor]:
+    """The previous local frame seen from the current grid, in voxel units: (``planar`` [n, 2, 2], the x-y block
+    of ``current_from_previous`` / voxel_size; ``offset`` [n, 2], the previous origin's current-frame x, y minus
+    the grid corner; ``move`` [n], its vertical shift). A previous-frame point (x, y, z) lands at the voxel
+    coordinates ``planar @ (x, y) + offset`` and ``(z - z_low) / voxel_size + move``."""
+    current_from_previous = torch.einsum("nji,njk->nik", rotation, previous_rotation)
+    shift = torch.einsum("nji,nj->ni", rotation, previous_position - position)  # previous origin, current frame
+    corner = torch.tensor(low[:2], device=position.device, dtype=position.dtype)
+    return current_from_previous[:, :2, :2] / voxel_size, (shift[:, :2] - corner) / voxel_size, shift[:, 2] / voxel_size
+
+
+def _anchor_axes(low, voxel_size: float, shape, device, dtype=torch.float32) -> tuple[Tensor, Tensor]:
+    """Local x [X, 2] and y [Y, 2] of the anchors of each voxel row / column: centre -+ voxel_size / 4."""
+    quarters = torch.tensor([-0.25, 0.25], device=device, dtype=dtype)
+    return tuple(
+        low[a] + (torch.arange(shape[a], device=device, dtype=dtype)[:, None] + 0.5 + quarters) * voxel_size
+        for a in range(2)
+    )
 
 
 def _carry_counts(
@@ -622,11 +675,9 @@ def _carry_counts(
     nx, ny, nz = shape
     n = previous.shape[0]
     device, dtype = position.device, position.dtype
-    current_from_previous = torch.einsum("nji,njk->nik", rotation, previous_rotation)
-    shift = torch.einsum("nji,nj->ni", rotation, previous_position - position)  # previous origin, current frame
+    planar, offset, move = _carry_frame(previous_position, previous_rotation, position, rotation, low, voxel_size)
     # z: the anchors of level iz sit at iz + 0.5 -+ 0.25 (voxel units) and land at levels iz + floor(0.25 + move)
     # and iz + floor(0.75 + move): counts = column @ W with W[iz, z'] = [z' = iz + s_1] + [z' = iz + s_2]
-    move = shift[:, 2] / voxel_size
     padded = -(-nz // 8) * 8
     levels = torch.arange(nz, device=device, dtype=dtype)
     targets = torch.arange(padded, device=device, dtype=dtype)
@@ -636,14 +687,11 @@ def _carry_counts(
         part = (lands & (targets < nz)).to(dtype)
         weight = part if weight is None else weight + part
     counts = torch.bmm(previous.view(n, nx * ny, nz).to(dtype), weight).to(torch.uint8)  # [n, X * Y, Z'], exact
-    # x, y: anchor offsets -+ voxel_size / 4 around the centres, moved by the planar rigid motion (voxel units)
-    quarters = torch.tensor([-0.25, 0.25], device=device, dtype=dtype)
-    ax = low[0] + (torch.arange(nx, device=device, dtype=dtype)[:, None] + 0.5 + quarters) * voxel_size  # [X, 2]
-    ay = low[1] + (torch.arange(ny, device=device, dtype=dtype)[:, None] + 0.5 + quarters) * voxel_size  # [Y, 2]
-    r = current_from_previous[:, :2, :2, None, None] / voxel_size  # [n, 2, 2, 1, 1]
-    offset = ((shift[:, :2] - torch.tensor(low[:2], device=device, dtype=dtype)) / voxel_size)[..., None, None]
-    from_x = (r[:, :, 0] * ax + offset).permute(0, 1, 3, 2)  # [n, 2 (new axis), 2 (x anchor), X]
-    from_y = (r[:, :, 1] * ay).permute(0, 1, 3, 2)  # [n, 2, 2 (y anchor), Y]
+    # x, y: the 4 anchors of each column moved by the planar rigid motion (voxel units)
+    anchor_x, anchor_y = _anchor_axes(low, voxel_size, shape, device, dtype)
+    r = planar[..., None, None]  # [n, 2, 2, 1, 1]
+    from_x = (r[:, :, 0] * anchor_x + offset[..., None, None]).permute(0, 1, 3, 2)  # [n, 2 (new axis), 2, X]
+    from_y = (r[:, :, 1] * anchor_y).permute(0, 1, 3, 2)  # [n, 2, 2 (y anchor), Y]
     cell = torch.floor(from_x[:, :, :, None, :, None] + from_y[:, :, None, :, None, :])  # [n, 2, 2, 2, X, Y]
     cell_x, cell_y = cell.unbind(1)
     ok = (cell_x >= 0) & (cell_x < nx) & (cell_y >= 0) & (cell_y < ny)  # [n, 2, 2, X, Y]

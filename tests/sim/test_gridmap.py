@@ -38,6 +38,7 @@ from mad.sim.scene import Scene, SceneConfig, generate_scene
 F64 = torch.float64
 CPU = torch.device("cpu")
 TIE = 1e-5  # metres: voxels whose boundary lies this close to a segment are ties
+BACKENDS = pytest.mark.parametrize("backend", ["torch", "numba"])  # the visibility kernels
 
 
 def _cast(obj, dtype):
@@ -280,9 +281,10 @@ OFFSET_GRID = GridConfig(x_range=(0.8, 4.8), y_range=(-2.0, 2.4), z_range=(-1.2,
     ],
     ids=["cluttered", "forest", "corridor", "camera-outside"],
 )
-def test_current_visibility_is_exact_per_segment(kind, seed, cfg):
+@BACKENDS
+def test_current_visibility_is_exact_per_segment(kind, seed, cfg, backend):
     camera = Camera(CameraConfig(height=9, width=16))
-    grid = Grid(cfg)
+    grid = Grid(dataclasses.replace(cfg, backend=backend))
     n = 2
     _, position, local_rotation, origin, camera_rotation, depth = _random_views(kind, n, seed, camera)
     assert (depth < camera.cfg.max_range).any() and (depth >= camera.cfg.max_range).any()
@@ -348,9 +350,10 @@ def test_compiled_walk_matches_eager_walk():
     assert torch.equal(torch.cat(slots), _ray_voxels(*args, steps))
 
 
-def test_visibility_marks_corner_cuts():
+@BACKENDS
+def test_visibility_marks_corner_cuts(backend):
     """Segments that clip voxel corners by a few millimetres: dense sampling misses them, the traversal does not."""
-    grid = Grid(GridConfig())
+    grid = Grid(GridConfig(backend=backend))
     camera = Camera(CameraConfig(height=1, width=1, hfov_deg=10, vfov_deg=10))  # one pixel along the optical axis
     g = torch.Generator().manual_seed(5)
     n = 64
@@ -371,9 +374,10 @@ def test_visibility_marks_corner_cuts():
     assert missed_by_sampling > 0  # the case is exercised
 
 
-def test_degenerate_segments():
+@BACKENDS
+def test_degenerate_segments(backend):
     """Axis-aligned segments (two direction components exactly zero) and zero-length segments (depth 0)."""
-    grid = Grid(GridConfig())
+    grid = Grid(GridConfig(backend=backend))
     camera = Camera(CameraConfig(height=1, width=1, hfov_deg=10, vfov_deg=10))  # direction (1, 0, 0)
     n = 5
     origin = torch.tensor([[0.13, 0.07, 0.21], [0.13, 0.07, 0.21], [4.9, 3.9, 1.9], [0.1, 0.1, 2.5], [0.1] * 3])
@@ -409,7 +413,8 @@ def test_occupancy_many_overlapping_solids():
     assert torch.equal(got & ~tie, (margin <= 0) & ~tie)
 
 
-def test_no_return_pixels():
+@BACKENDS
+def test_no_return_pixels(backend):
     """Looking up into an empty sky: every pixel has no return. Mixed scenes: off marks only the hit pixels."""
     camera = Camera(CameraConfig(height=6, width=8))
     n = 2
@@ -421,7 +426,7 @@ def test_no_return_pixels():
     depth = camera.render(empty, origin, camera_rotation)
     assert (depth == camera.cfg.max_range).all()
     local_rotation = yaw_rotation(heading)
-    on, off = Grid(GridConfig()), Grid(GridConfig(free_on_no_return=False))
+    on, off = Grid(GridConfig(backend=backend)), Grid(GridConfig(free_on_no_return=False, backend=backend))
     assert not current_visibility(off, depth, camera, origin, camera_rotation, position, local_rotation).any()
     visible = current_visibility(on, depth, camera, origin, camera_rotation, position, local_rotation)
     start, end, _ = _segments(camera, depth, origin, camera_rotation, position, local_rotation)
@@ -481,8 +486,9 @@ def _random_mask(n, v, g, p=0.3):
     [GridConfig(), GridConfig(x_range=(-1.2, 1.2), y_range=(-0.8, 1.2), z_range=(-2.2, 2.6), voxel_size=0.2)],
     ids=["default", "tall"],
 )
-def test_carry_matches_anchor_loop(cfg):
-    grid = Grid(cfg)
+@BACKENDS
+def test_carry_matches_anchor_loop(cfg, backend):
+    grid = Grid(dataclasses.replace(cfg, backend=backend))
     g = torch.Generator().manual_seed(6)
     n = 4
     previous = _random_mask(n, grid.n_voxels, g, 0.05)
@@ -501,8 +507,9 @@ def test_carry_matches_anchor_loop(cfg):
     assert got[0].sum() > 0.5 * previous[0].sum()  # a pure turn keeps most of the map
 
 
-def test_carry_identity_and_grid_exit():
-    grid = Grid(GridConfig())
+@BACKENDS
+def test_carry_identity_and_grid_exit(backend):
+    grid = Grid(GridConfig(backend=backend))
     g = torch.Generator().manual_seed(7)
     n = 3
     previous = _random_mask(n, grid.n_voxels, g)
@@ -531,9 +538,10 @@ def _hover_setup(seed: int):
     return camera, scene, position, mount, thrust
 
 
-def test_hover_keeps_the_map_stable():
+@BACKENDS
+def test_hover_keeps_the_map_stable(backend):
     camera, scene, position, mount, thrust = _hover_setup(8)
-    grid = Grid(GridConfig())
+    grid = Grid(GridConfig(backend=backend))
     heading = _heading(torch.tensor([0.2]))
     rotation = yaw_rotation(heading)
     vgm = torch.zeros(1, grid.n_voxels, dtype=torch.bool)
@@ -549,9 +557,10 @@ def test_hover_keeps_the_map_stable():
     assert all(torch.equal(h, history[0]) for h in history)
 
 
-def test_turning_in_place_accumulates_visibility_all_around():
+@BACKENDS
+def test_turning_in_place_accumulates_visibility_all_around(backend):
     camera, scene, position, mount, thrust = _hover_setup(9)
-    grid = Grid(GridConfig())
+    grid = Grid(GridConfig(backend=backend))
     vgm = torch.zeros(1, grid.n_voxels, dtype=torch.bool)
     yaw0 = 0.3
     previous_rotation = yaw_rotation(_heading(torch.tensor([yaw0])))
@@ -570,6 +579,39 @@ def test_turning_in_place_accumulates_visibility_all_around():
     centres = grid.centers[vgm[0]]
     sector = torch.floor((torch.atan2(centres[:, 1], centres[:, 0]) + math.pi) / (math.pi / 4)).long() % 8
     assert torch.bincount(sector, minlength=8).min() > 20  # visible voxels in every 45 deg yaw sector
+
+
+def test_backends_give_identical_maps():
+    """The numba kernels reproduce the torch kernels bit for bit on full-size views: current frame (all three
+    scenes, both no-return settings) and carry-over of its map under random yaw-only motions."""
+    camera = Camera(CameraConfig())
+    n = 16
+    for kind, seed in (("cluttered", 32), ("forest", 33), ("corridor", 34)):
+        _, position, local_rotation, origin, camera_rotation, depth = _random_views(kind, n, seed, camera)
+        for free in (True, False):
+            maps = []
+            for backend in ("torch", "numba"):
+                grid = Grid(GridConfig(free_on_no_return=free, backend=backend))
+                assert grid.backend == backend
+                current = current_visibility(grid, depth, camera, origin, camera_rotation, position, local_rotation)
+                g = torch.Generator().manual_seed(seed)
+                rotation = yaw_rotation(_heading((2 * torch.rand(n, generator=g) - 1) * math.pi))
+                moved = position + torch.randn(n, 3, generator=g)
+                carried = carry_visibility(grid, current, position, local_rotation, moved, rotation)
+                maps.append((current, carried))
+            assert maps[0][0].sum() > 50 * n and maps[0][1].any()
+            assert torch.equal(maps[0][0], maps[1][0]) and torch.equal(maps[0][1], maps[1][1])
+
+
+def test_backend_selection():
+    assert Grid(GridConfig()).backend == "numba"  # auto on CPU
+    assert Grid(GridConfig(backend="torch")).backend == "torch"
+    tall = GridConfig(z_range=(-8.0, 8.0), voxel_size=0.2)  # 80 levels: beyond the numba carry-over's word
+    assert Grid(tall).backend == "torch"
+    with pytest.raises(ConfigError, match="at most 62 levels"):
+        Grid(dataclasses.replace(tall, backend="numba"))
+    with pytest.raises(ConfigError, match=r"grid\.backend"):
+        GridConfig(backend="cuda")
 
 
 # --------------------------------------------------------------------------------------------------- packing
