@@ -23,13 +23,20 @@ from mad.config import ConfigError
 
 EXIT_USAGE = 2
 SCENES = ("cluttered", "forest", "corridor")
-POLICIES = ("random", "hover", "straight")  # mirrors mad.eval.rollout.POLICIES (kept here for a torch-free --help)
+POLICIES = (
+    "random",
+    "hover",
+    "straight",
+    "wander",
+)  # mirrors mad.envs.policies.POLICIES (kept here for a torch-free --help)
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="mad", description="MAD quadrotor simulator tools.")
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     _add_rollout(commands)
+    _add_train_wm(commands)
+    _add_eval_wm(commands)
     viz = commands.add_parser("viz", help="figures of saved results", description="Figures of saved results.")
     viz_commands = viz.add_subparsers(dest="viz_command", required=True, metavar="WHAT")
     _add_viz_rollout(viz_commands)
@@ -115,6 +122,83 @@ def _cmd_rollout(args: argparse.Namespace) -> int:
         "collisions": int(data["collision"].sum()),
     }
     print(json.dumps(summary))
+    return 0
+
+
+# ------------------------------------------------------------------------------------------- world model
+WM_PRESETS = ("tiny", "cpu", "paper")
+
+
+def _add_train_wm(commands) -> None:
+    p = commands.add_parser(
+        "train-wm",
+        help="train the MAD world model alone from a behaviour policy's data",
+        description="Collect data with a scripted behaviour policy and train the world model from replay "
+        "(mad/algos/world_model_trainer.py). Writes config.yaml, metrics.jsonl, tensorboard/, checkpoint.pt and "
+        "replay.pt to --run-dir. Trailing key=value pairs override WorldModelTrainConfig fields, e.g. "
+        "model.target=depth env.scene.kind=forest time_limit_minutes=60.",
+    )
+    p.add_argument("--preset", choices=WM_PRESETS, default="cpu", help="size preset (default: %(default)s)")
+    p.add_argument("--run-dir", required=True, metavar="DIR", help="output folder")
+    p.add_argument("--seed", type=int, help="seed (default: the preset's)")
+    p.add_argument("--resume", action="store_true", help="continue the run in --run-dir from its checkpoint")
+    p.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides")
+    p.set_defaults(func=_cmd_train_wm)
+
+
+def _cmd_train_wm(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from mad.algos.world_model_trainer import CONFIG, WorldModelTrainConfig, WorldModelTrainer
+    from mad.config import load_config
+
+    overrides = list(args.overrides) + ([f"seed={args.seed}"] if args.seed is not None else [])
+    if args.resume:  # the saved config is the run's; overrides may only extend it (e.g. env_steps)
+        cfg = load_config(WorldModelTrainConfig, Path(args.run_dir) / CONFIG, overrides)
+    else:
+        cfg = load_config(WorldModelTrainConfig, f"wm/{args.preset}", overrides)
+    trainer = WorldModelTrainer(cfg, args.run_dir, resume=args.resume)
+    print(json.dumps({"run_dir": args.run_dir, "parameters": trainer.model.parameter_counts()["total"]}))
+    evaluation = trainer.train()
+    print(json.dumps({"env_steps": trainer.env_steps, "updates": trainer.updates, **evaluation}))
+    return 0
+
+
+def _add_eval_wm(commands) -> None:
+    p = commands.add_parser(
+        "eval-wm",
+        help="reconstruction and open-loop prediction scores of a world-model checkpoint",
+        description="Collect held-out episodes (seed + 2000) with the run's behaviour policy and print JSON: "
+        "posterior reconstruction scores and open-loop prior rollouts k = 1..horizon after a context, with "
+        "trivial baselines (mad/models/reconstruction.py).",
+    )
+    p.add_argument("checkpoint", metavar="CHECKPOINT", help="checkpoint.pt of a 'mad train-wm' run")
+    p.add_argument("--scene", metavar="{" + ",".join(SCENES) + "}", help="scene kind (default: the run's)")
+    p.add_argument("--envs", type=int, default=16, help="held-out envs (default: %(default)s)")
+    p.add_argument("--steps", type=int, default=200, help="steps per held-out env (default: %(default)s)")
+    p.add_argument("--out", metavar="FILE.json", help="also write the JSON here")
+    p.set_defaults(func=_cmd_eval_wm)
+
+
+def _cmd_eval_wm(args: argparse.Namespace) -> int:
+    import dataclasses
+    from pathlib import Path
+
+    from mad.algos.world_model_trainer import evaluation_set, load_world_model
+    from mad.models.reconstruction import score_world_model
+
+    model, cfg = load_world_model(args.checkpoint)
+    env = (
+        cfg.env
+        if args.scene is None
+        else dataclasses.replace(cfg.env, scene=dataclasses.replace(cfg.env.scene, kind=args.scene))
+    )
+    cfg = dataclasses.replace(cfg, env=env, eval_envs=args.envs, eval_steps=args.steps, seed=cfg.seed + 1000)
+    scores = score_world_model(model, evaluation_set(cfg), cfg.context, cfg.horizon)
+    text = json.dumps({"checkpoint": args.checkpoint, "scene": env.scene.kind, **scores})
+    print(text)
+    if args.out:
+        Path(args.out).write_text(text + "\n")
     return 0
 
 

@@ -161,7 +161,9 @@ def load_config(cls: type[T], preset: str | Path | None = None, overrides: typin
         if not path.suffix:
             path = PRESET_DIR / f"{preset}.yaml"
         if not path.is_file():
-            available = ", ".join(sorted(p.stem for p in PRESET_DIR.glob("*.yaml")))
+            available = ", ".join(
+                sorted(str(p.relative_to(PRESET_DIR).with_suffix("")) for p in PRESET_DIR.rglob("*.yaml"))
+            )
             raise ConfigError(f"preset {str(preset)!r} not found; available presets: {available}")
         data = yaml.safe_load(path.read_text()) or {}
         merged = _merge(to_dict(cfg), data, str(path))

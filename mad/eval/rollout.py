@@ -20,8 +20,6 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
-from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -31,10 +29,12 @@ from tqdm import tqdm
 
 from mad.config import to_dict
 from mad.envs.navigation import NavigationConfig, NavigationEnv
+from mad.envs.policies import POLICIES, make_policy
 from mad.sim import dynamics
 from mad.sim.camera import Camera
 from mad.sim.dynamics import QuadState
 from mad.sim.frames import body_rotation, heading_yaw, matrix_to_quaternion, yaw_rotation
+from mad.utils.io import atomic_write
 
 FORMAT_VERSION = 1
 GRID_MAPS = ("occupancy", "visibility")  # observation keys of NavigationConfig.grid_maps, stored as [..., X, Y, Z]
@@ -42,39 +42,11 @@ GRID_INDEX_ORDER = (
     "C order over [X, Y, Z]: flat = (ix * Y + iy) * Z + iz; ix local x forward, iy local y left, iz up; "
     "voxel (0,0,0) corner at (x_range[0], y_range[0], z_range[0]) of the drone-centred local frame"
 )
-POLICIES = ("random", "hover", "straight")
-STRAIGHT_GAIN = 2.0  # 1/s: velocity-tracking gain of the "straight" policy
-
-Policy = Callable[[dict[str, Tensor]], Tensor]
 
 
 def _np(x: Tensor) -> np.ndarray:
     """A detached CPU copy (``Tensor.numpy`` shares memory, and the env writes resets in place)."""
     return x.detach().cpu().numpy().copy()
-
-
-def make_policy(name: str, env: NavigationEnv) -> Policy:
-    """A scripted policy ``obs -> action [n_envs, 3]`` (local-frame thrust accelerations, m/s^2)."""
-    if name not in POLICIES:
-        raise ValueError(f"policy={name!r} is not allowed; choose one of {', '.join(POLICIES)}")
-    gravity = env.cfg.dynamics.gravity
-    up = torch.tensor([0.0, 0.0, gravity], device=env.device)
-    if name == "hover":
-        return lambda obs: up.expand(env.n_envs, 3).clone()
-    if name == "straight":
-
-        def straight(obs: dict[str, Tensor]) -> Tensor:
-            p = obs["proprioception"]  # local frame: [v_tar, v, body z]
-            return up + STRAIGHT_GAIN * (p[:, 0:3] - p[:, 3:6])
-
-        return straight
-    generator = torch.Generator(device=env.device).manual_seed(env.cfg.seed + 1)
-
-    def random(obs: dict[str, Tensor]) -> Tensor:
-        low, high = env.action_low, env.action_high
-        return low + (high - low) * torch.rand(env.n_envs, 3, generator=generator, device=env.device)
-
-    return random
 
 
 def _state_fields(state: QuadState) -> dict[str, np.ndarray]:
@@ -258,28 +230,9 @@ def _grid_metadata(env: NavigationEnv) -> dict[str, np.ndarray]:
 
 
 def save_rollout(path: str | os.PathLike, data: dict[str, np.ndarray]) -> Path:
-    """Write ``data`` to ``path`` with ``np.savez_compressed``, atomically (temp file in the same folder, then
-    ``os.replace``): readers never see a partial file. The name is used as given (no ``.npz`` is appended)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes the file private (0600); give it the usual permissions
-        with os.fdopen(fd, "wb") as f:
-            np.savez_compressed(f, **data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
-
-
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
+    """Write ``data`` to ``path`` with ``np.savez_compressed``, atomically (:func:`mad.utils.io.atomic_write`):
+    readers never see a partial file. The name is used as given (no ``.npz`` is appended)."""
+    return atomic_write(path, lambda f: np.savez_compressed(f, **data))
 
 
 def load_rollout(path: str | os.PathLike) -> dict[str, np.ndarray]:

@@ -24,9 +24,14 @@ voxel_size)`` on each axis (ix along local x, iy along local y, iz along z) and 
 Measure-zero ties (a point exactly on a voxel face, a segment through a voxel edge or corner, a segment end on a
 face) are resolved by floating-point rounding and may go either way; nothing else is approximate.
 
-The kernels are plain functions of tensors (fixed-size loops, no data-dependent Python control flow in the hot
-code), so ``Grid(cfg, device, compile=True)`` wraps them with ``torch.compile`` (default ``dynamic=None``): same
-results. What stays eager between the compiled pieces: the occupancy culling (``nonzero``) and row gathers, and
+Backends (``GridConfig.backend``): the torch kernels here are the reference and run on any device; on CPU,
+``auto`` (the default) hands the scatter-heavy parts of the visibility map, the traversal walk and the carry-over,
+to the numba kernels of :mod:`mad.sim.gridmap_cpu` (per-env loops, plain stores; 3-4x faster on 2 cores), which
+consume the same torch-computed walk setup and relative pose and give identical maps.
+
+The torch kernels are plain functions of tensors (fixed-size loops, no data-dependent Python control flow in the
+hot code), so ``Grid(cfg, device, compile=True)`` wraps them with ``torch.compile`` (default ``dynamic=None``):
+same results. What stays eager between the compiled pieces: the occupancy culling (``nonzero``) and row gathers, and
 every index write (``index_put`` / ``index_add``): compiled scatters are slower than the eager ones on CPU.
 Eager mode has its own in-place variant of the visibility walk (:func:`_walk_in_place`).
 """

@@ -8,16 +8,23 @@ torch and is shared with the reference path; these kernels reproduce its arithme
 the same dtype, so both backends give identical maps (the tests check it against the same oracles).
 
 Kernels are compiled on first use and cached on disk (``cache=True``); they run on ``torch.get_num_threads()``
-threads.
+threads of numba's own ``workqueue`` pool (its OpenMP layer would share, and reconfigure, the OpenMP runtime that
+torch runs on: torch's thread count changes and every small torch op slows down by milliseconds). Set
+``NUMBA_THREADING_LAYER`` to choose another layer.
 """
 
 from __future__ import annotations
+
+import os
 
 import numba
 import numpy as np
 import torch
 from numba import prange
 from torch import Tensor
+
+if "NUMBA_THREADING_LAYER" not in os.environ:
+    numba.config.THREADING_LAYER = "workqueue"
 
 MAX_LEVELS = 62  # the carry-over packs a column's levels into one int64 word
 

@@ -1,0 +1,142 @@
+"""Sequence replay of environment transitions on the training device, one ring buffer per environment.
+
+An entry is one observation with what led to it (Dreamer convention): ``depth`` (float16, m), ``proprioception``
+[9], ``action`` (the previous action, normalised; zero at an episode start), ``reward`` (of the transition into
+this observation), ``continuation`` (0 after a termination), ``is_first`` and the bit-packed ``occupancy`` /
+``visibility`` maps (:func:`mad.sim.gridmap.pack`, 500 bytes each). When an episode ends the final observation is
+stored, then the first observation of the next one (``is_first``), so both sides of every boundary are kept.
+
+:meth:`Replay.sample` draws ``batch`` windows of ``length`` consecutive entries of one env, uniformly over all
+valid windows; a window may cross an episode start, which then carries ``is_first`` and resets the model state
+there. The window's first entry is flagged ``is_first`` as well: the model starts from its initial state.
+
+Memory: :attr:`Replay.bytes_per_entry` (2,206 bytes for 18x32 depth, 9-d sensors, 3-d actions and two 4,000-voxel
+maps: 1,152 depth + 1,000 maps + 54 vectors and flags).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from mad.config import check_range
+from mad.sim.gridmap import pack, unpack
+
+
+@dataclass
+class ReplayConfig:
+    capacity: int = 100_000  # entries, all envs together (oldest overwritten first)
+
+    def __post_init__(self) -> None:
+        check_range("replay.capacity", self.capacity, 1, 1 << 34)
+
+
+class Replay:
+    def __init__(
+        self,
+        capacity: int,
+        n_envs: int,
+        image: tuple[int, int],
+        sensory: int,
+        actions: int,
+        n_voxels: int,
+        device: torch.device | str = "cpu",
+    ):
+        self.n_envs, self.n_voxels = n_envs, n_voxels
+        self.length = capacity // n_envs  # entries per env
+        if self.length < 2:
+            raise ValueError(f"replay.capacity={capacity} leaves fewer than 2 entries per env for {n_envs} envs")
+        self.device = torch.device(device)
+        n, L = n_envs, self.length
+        packed = -(-n_voxels // 8)
+        kw = {"device": self.device}
+        self.data: dict[str, Tensor] = {
+            "depth": torch.zeros(n, L, *image, dtype=torch.float16, **kw),
+            "proprioception": torch.zeros(n, L, sensory, **kw),
+            "action": torch.zeros(n, L, actions, **kw),
+            "reward": torch.zeros(n, L, **kw),
+            "continuation": torch.zeros(n, L, dtype=torch.bool, **kw),
+            "is_first": torch.zeros(n, L, dtype=torch.bool, **kw),
+            "occupancy": torch.zeros(n, L, packed, dtype=torch.uint8, **kw),
+            "visibility": torch.zeros(n, L, packed, dtype=torch.uint8, **kw),
+        }
+        self.position = torch.zeros(n, dtype=torch.long, **kw)  # next write slot per env
+        self.count = torch.zeros(n, dtype=torch.long, **kw)  # entries written per env (not capped)
+
+    @property
+    def bytes_per_entry(self) -> int:
+        return sum(t[0, 0].numel() * t.element_size() for t in self.data.values())
+
+    @property
+    def size(self) -> int:
+        return int(self.count.clamp(max=self.length).sum())
+
+    def add(self, entry: dict[str, Tensor], envs: Tensor | None = None) -> None:
+        """Append one entry per env of ``envs`` (all envs if None); maps as bool [n, V], depth in metres."""
+        envs = torch.arange(self.n_envs, device=self.device) if envs is None else envs
+        if envs.numel() == 0:
+            return
+        slot = self.position[envs]
+        for key, value in entry.items():
+            if key in ("occupancy", "visibility"):
+                value = pack(value)
+            self.data[key][envs, slot] = value.to(self.data[key].dtype)
+        self.position[envs] = (slot + 1) % self.length
+        self.count[envs] += 1
+
+    def sample(self, batch: int, length: int, generator: torch.Generator | None = None) -> dict[str, Tensor]:
+        """``batch`` windows of ``length`` consecutive entries [batch, length, ...] (maps unpacked to bool)."""
+        filled = self.count.clamp(max=self.length)
+        starts = (filled - length + 1).clamp_min(0)  # valid window starts per env
+        if length > self.length or int(starts.sum()) == 0:
+            raise ValueError(f"replay holds no window of {length} entries yet (per env: at most {self.length})")
+        pick = torch.multinomial(starts.double(), batch, replacement=True, generator=generator).to(self.device)
+        offset = (torch.rand(batch, generator=generator).to(self.device) * starts[pick]).long()
+        out = self._gather(pick, offset, length)
+        out["is_first"][:, 0] = True  # the model starts each window from its initial state
+        return out
+
+    def windows(self, length: int, stride: int | None = None) -> dict[str, Tensor]:
+        """Every window of ``length`` entries that starts at a multiple of ``stride`` (default ``length``) of each
+        env's stored history and lies inside one episode: a deterministic evaluation batch [count, length, ...]."""
+        stride = length if stride is None else stride
+        filled = self.count.clamp(max=self.length)
+        picks, offsets = [], []
+        for env in range(self.n_envs):
+            for offset in range(0, int(filled[env]) - length + 1, stride):
+                picks.append(env)
+                offsets.append(offset)
+        if not picks:
+            raise ValueError(f"replay holds no window of {length} entries")
+        out = self._gather(torch.tensor(picks, device=self.device), torch.tensor(offsets, device=self.device), length)
+        inside = ~out["is_first"][:, 1:].any(1)
+        if not inside.any():
+            raise ValueError(f"no window of {length} entries lies inside one episode")
+        return {key: value[inside] for key, value in out.items()}
+
+    def _gather(self, pick: Tensor, offset: Tensor, length: int) -> dict[str, Tensor]:
+        filled = self.count.clamp(max=self.length)
+        oldest = (self.position[pick] - filled[pick]) % self.length
+        index = ((oldest + offset)[:, None] + torch.arange(length, device=self.device)) % self.length  # [B, L]
+        out = {key: value[pick[:, None], index] for key, value in self.data.items()}
+        batch = pick.numel()
+        for key in ("occupancy", "visibility"):
+            out[key] = unpack(out[key].flatten(0, 1), self.n_voxels).view(batch, length, self.n_voxels)
+        out["depth"] = out["depth"].float()
+        return out
+
+    def state_dict(self) -> dict[str, Tensor]:
+        return {**{f"data.{k}": v for k, v in self.data.items()}, "position": self.position, "count": self.count}
+
+    def load_state_dict(self, state: dict[str, Tensor]) -> None:
+        for key, value in self.data.items():
+            if state[f"data.{key}"].shape != value.shape:
+                raise ValueError(
+                    f"replay field {key} has shape {tuple(state[f'data.{key}'].shape)}, expected "
+                    f"{tuple(value.shape)} (capacity / n_envs changed?)"
+                )
+            value.copy_(state[f"data.{key}"])
+        self.position.copy_(state["position"])
+        self.count.copy_(state["count"])

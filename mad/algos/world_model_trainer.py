@@ -1,0 +1,260 @@
+"""Training the world model alone (``mad train-wm``): collect with a behaviour policy, train from replay.
+
+Loop: every vector step of the env appends ``n_envs`` entries to the replay; once ``prefill`` env steps are
+stored, model updates (one batch of ``batch_size x sequence_length`` entries each) are run so that the entries
+trained per env step collected stay at ``replay_ratio``. Every ``eval_every`` env steps the model is scored on a
+held-out set (:func:`mad.models.reconstruction.score_world_model`, collected once with another seed); every
+``checkpoint_minutes`` and at the end the model, optimiser, counters, RNG state and the replay are written
+atomically, so a killed run resumes where its last checkpoint left it (the envs start fresh episodes then).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+from tqdm import tqdm
+
+from mad.algos.collect import Collector
+from mad.algos.replay import Replay, ReplayConfig
+from mad.config import ConfigError, check_choice, check_range, from_dict, save_config, to_dict
+from mad.envs.navigation import NavigationConfig, NavigationEnv
+from mad.envs.policies import POLICIES, make_policy
+from mad.models.reconstruction import score_world_model
+from mad.models.world_model import Spaces, WorldModel, WorldModelConfig
+from mad.utils.checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
+from mad.utils.metrics import MetricLogger
+
+CHECKPOINT = "checkpoint.pt"
+REPLAY = "replay.pt"
+CONFIG = "config.yaml"
+
+
+@dataclass
+class WorldModelTrainConfig:
+    env: NavigationConfig = field(default_factory=lambda: NavigationConfig(n_envs=16, grid_maps=True))
+    model: WorldModelConfig = field(default_factory=WorldModelConfig)
+    replay: ReplayConfig = field(default_factory=ReplayConfig)
+    behaviour: str = "wander"  # behaviour policy: a scripted policy of mad.envs.policies
+    seed: int = 0
+    env_steps: int = 200_000  # total env steps to collect (all envs together)
+    prefill: int = 5_000  # env steps collected before the first update
+    batch_size: int = 16
+    sequence_length: int = 64
+    replay_ratio: float = 4.0  # replayed entries trained per env step collected
+    eval_every: int = 20_000  # env steps between held-out evaluations
+    eval_envs: int = 8
+    eval_steps: int = 150  # steps per held-out env
+    context: int = 4  # evaluation: posterior steps before the open-loop prior rollout
+    horizon: int = 16  # evaluation: prior rollout length
+    checkpoint_minutes: float = 10.0
+    time_limit_minutes: float = 0.0  # stop (evaluate, checkpoint) after this much wall time; 0: no limit
+    log_every: int = 50  # updates between metric records
+    save_replay: bool = True  # write the replay beside checkpoints (resume without losing data)
+    tensorboard: bool = True
+
+    def __post_init__(self) -> None:
+        check_choice("behaviour", self.behaviour, POLICIES)
+        check_range("seed", self.seed, 0, 2**62)
+        check_range("env_steps", self.env_steps, 1, 1e12)
+        check_range("prefill", self.prefill, 0, 1e12)
+        check_range("batch_size", self.batch_size, 1, 1 << 16)
+        check_range("sequence_length", self.sequence_length, 2, 1 << 16)
+        check_range("replay_ratio", self.replay_ratio, 1e-6, 1e6)
+        check_range("eval_every", self.eval_every, 1, 1e12)
+        check_range("eval_envs", self.eval_envs, 1, 1 << 16)
+        check_range("context", self.context, 1, 1024)
+        check_range("horizon", self.horizon, 1, 1024)
+        check_range("eval_steps", self.eval_steps, self.context + self.horizon, 1e7)
+        check_range("checkpoint_minutes", self.checkpoint_minutes, 0.0, 1e6)
+        check_range("time_limit_minutes", self.time_limit_minutes, 0.0, 1e6)
+        check_range("log_every", self.log_every, 1, 1e9)
+        if self.model.target == "grids" and not self.env.grid_maps:
+            raise ConfigError("model.target=grids needs env.grid_maps=true (the maps are the reconstruction target)")
+        if self.replay.capacity // self.env.n_envs < self.sequence_length:
+            raise ConfigError(
+                f"replay.capacity={self.replay.capacity} holds {self.replay.capacity // self.env.n_envs} entries per "
+                f"env for env.n_envs={self.env.n_envs}; sequence_length={self.sequence_length} needs at least that"
+            )
+
+
+def spaces_of(env: NavigationEnv) -> Spaces:
+    """The observation and action sizes a world model for ``env`` is built for."""
+    camera = env.cfg.camera
+    x, y, z = env.cfg.grid.shape
+    return Spaces(
+        height=camera.height,
+        width=camera.width,
+        max_range=float(camera.max_range),
+        sensory=env.observation_shapes["proprioception"][0],
+        actions=3,
+        n_voxels=x * y * z,
+    )
+
+
+def build_replay(capacity: int, env: NavigationEnv, spaces: Spaces) -> Replay:
+    return Replay(
+        capacity, env.n_envs, (spaces.height, spaces.width), spaces.sensory, spaces.actions, spaces.n_voxels, env.device
+    )
+
+
+def evaluation_set(cfg: WorldModelTrainConfig) -> dict[str, torch.Tensor]:
+    """Held-out windows: ``eval_envs`` envs (seed ``seed + 1000``) flown by the behaviour policy for ``eval_steps``
+    steps; windows of ``context + horizon`` entries inside one episode."""
+    env = NavigationEnv(dataclasses.replace(cfg.env, n_envs=cfg.eval_envs, seed=cfg.seed + 1000))
+    spaces = spaces_of(env)
+    replay = build_replay(cfg.eval_envs * (2 * cfg.eval_steps + 2), env, spaces)
+    collector = Collector(env, replay, make_policy(cfg.behaviour, env, seed=cfg.seed + 1001))
+    for _ in range(cfg.eval_steps):
+        collector.step()
+    length = cfg.context + cfg.horizon
+    return replay.windows(length, stride=length // 2)
+
+
+class WorldModelTrainer:
+    def __init__(self, cfg: WorldModelTrainConfig, run_dir: str | Path, resume: bool = False):
+        self.cfg, self.run_dir = cfg, Path(run_dir)
+        checkpoint_path = self.run_dir / CHECKPOINT
+        if resume and not checkpoint_path.is_file():
+            raise FileNotFoundError(f"--resume: no checkpoint at {str(checkpoint_path)!r}")
+        if not resume and checkpoint_path.is_file():
+            raise ValueError(f"{str(self.run_dir)!r} already holds a run; pass --resume or choose another --run-dir")
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        save_config(cfg, self.run_dir / CONFIG)
+        torch.manual_seed(cfg.seed)
+        self.env = NavigationEnv(cfg.env)
+        self.spaces = spaces_of(self.env)
+        self.model = WorldModel(cfg.model, self.spaces).to(self.env.device)
+        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=cfg.model.lr, eps=cfg.model.eps)
+        self.replay = build_replay(cfg.replay.capacity, self.env, self.spaces)
+        self.generator = torch.Generator().manual_seed(cfg.seed + 7)
+        self.env_steps = 0
+        self.updates = 0
+        if resume:
+            self._load(checkpoint_path)
+        policy_seed = cfg.seed + 1 + self.updates  # a resumed run does not replay the same noise
+        self.collector = Collector(self.env, self.replay, make_policy(cfg.behaviour, self.env, seed=policy_seed))
+        self.eval_batch = evaluation_set(cfg)
+        self.logger = MetricLogger(self.run_dir, tensorboard=cfg.tensorboard)
+
+    # ------------------------------------------------------------------------------------------ checkpoints
+    def payload(self) -> dict:
+        return {
+            "kind": "world_model",
+            "config": to_dict(self.cfg),
+            "spaces": vars(self.spaces),
+            "model": self.model.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "env_steps": self.env_steps,
+            "updates": self.updates,
+            "rng": rng_state(),
+            "generator": self.generator.get_state(),
+        }
+
+    def save(self) -> Path:
+        if self.cfg.save_replay:
+            save_checkpoint(self.run_dir / REPLAY, {"kind": "replay", "replay": self.replay.state_dict()})
+        return save_checkpoint(self.run_dir / CHECKPOINT, self.payload())
+
+    def _load(self, path: Path) -> None:
+        payload = load_checkpoint(path, self.env.device)
+        self.model.load_state_dict(payload["model"])
+        self.optimizer.load_state_dict(payload["optimizer"])
+        self.env_steps, self.updates = int(payload["env_steps"]), int(payload["updates"])
+        set_rng_state(payload["rng"])
+        self.generator.set_state(payload["generator"])
+        replay_path = self.run_dir / REPLAY
+        if replay_path.is_file():
+            self.replay.load_state_dict(load_checkpoint(replay_path, self.env.device)["replay"])
+
+    # --------------------------------------------------------------------------------------------- training
+    def update(self) -> dict[str, torch.Tensor]:
+        cfg = self.cfg
+        batch = self.replay.sample(cfg.batch_size, cfg.sequence_length, self.generator)
+        loss, metrics, _ = self.model.loss(batch)
+        if not torch.isfinite(loss):
+            terms = ", ".join(f"{k}={float(v):.4g}" for k, v in metrics.items())
+            raise FloatingPointError(
+                f"non-finite world-model loss at update {self.updates} ({terms}); stopped, the last checkpoint in "
+                f"{str(self.run_dir)!r} is intact"
+            )
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        metrics["grad_norm"] = torch.nn.utils.clip_grad_norm_(self.model.parameters(), cfg.model.grad_clip)
+        self.optimizer.step()
+        self.updates += 1
+        return metrics
+
+    def updates_due(self) -> int:
+        cfg = self.cfg
+        trained = cfg.replay_ratio * max(0, self.env_steps - cfg.prefill)
+        return math.floor(trained / (cfg.batch_size * cfg.sequence_length)) - self.updates
+
+    def evaluate(self) -> dict[str, float]:
+        scores = score_world_model(self.model, self.eval_batch, self.cfg.context, self.cfg.horizon)
+        flat = {f"eval/posterior/{k}": v for k, v in scores["posterior"].items()}
+        for row in scores["prior"]:
+            if row["k"] in (1, 4, 8, 16):
+                flat.update({f"eval/prior_k{row['k']}/{k}": v for k, v in row.items() if k != "k"})
+        return flat
+
+    def train(self, progress: bool | None = None) -> dict[str, float]:
+        """Run until ``env_steps`` (or the time limit); returns the last evaluation."""
+        cfg = self.cfg
+        bar = tqdm(total=cfg.env_steps, initial=self.env_steps, unit="step", disable=progress is False)
+        last_checkpoint, last_eval_at = time.monotonic(), self.env_steps
+        started, started_steps, started_updates = time.monotonic(), self.env_steps, self.updates
+        pending: list[dict[str, torch.Tensor]] = []
+        evaluation: dict[str, float] = {}
+        try:
+            deadline = started + 60.0 * cfg.time_limit_minutes if cfg.time_limit_minutes else math.inf
+            while self.env_steps < cfg.env_steps and time.monotonic() < deadline:
+                self.collector.step()
+                self.env_steps += self.env.n_envs
+                bar.update(self.env.n_envs)
+                for _ in range(max(0, self.updates_due())):
+                    pending.append(self.update())
+                    if self.updates % cfg.log_every == 0:
+                        elapsed = time.monotonic() - started
+                        record = {k: torch.stack([m[k] for m in pending]).mean() for k in pending[0]}
+                        record.update(self.collector.pop_stats())
+                        record["env_steps_per_s"] = (self.env_steps - started_steps) / elapsed
+                        record["updates_per_s"] = (self.updates - started_updates) / elapsed
+                        record["updates"] = self.updates
+                        logged = self.logger.log(self.env_steps, record)
+                        bar.set_postfix(loss=f"{logged['loss/total']:.1f}", updates=self.updates)
+                        pending = []
+                if self.env_steps - last_eval_at >= cfg.eval_every and self.updates:
+                    evaluation = self.logger.log(self.env_steps, self.evaluate())
+                    last_eval_at = self.env_steps
+                    bar.write(_summary(self.env_steps, evaluation))
+                if time.monotonic() - last_checkpoint >= 60.0 * cfg.checkpoint_minutes:
+                    self.save()
+                    last_checkpoint = time.monotonic()
+            evaluation = self.logger.log(self.env_steps, self.evaluate())
+            self.save()
+        finally:
+            bar.close()
+            self.logger.close()
+        return evaluation
+
+
+def _summary(step: int, evaluation: dict[str, float]) -> str:
+    keys = ("occupancy_f1", "visibility_iou", "velocity_error")
+    parts = [f"{k}={evaluation[f'eval/posterior/{k}']:.3f}" for k in keys if f"eval/posterior/{k}" in evaluation]
+    return f"[eval @ {step} env steps] posterior " + " ".join(parts)
+
+
+def load_world_model(path: str | Path, device: torch.device | str = "cpu") -> tuple[WorldModel, WorldModelTrainConfig]:
+    """The model (eval mode) and run config of a ``world_model`` checkpoint."""
+    payload = load_checkpoint(path, device)
+    if payload["kind"] != "world_model":
+        raise ValueError(f"{str(path)!r} holds a {payload['kind']!r} checkpoint, not a world model")
+    cfg = from_dict(WorldModelTrainConfig, payload["config"])
+    model = WorldModel(cfg.model, Spaces(**payload["spaces"])).to(device)
+    model.load_state_dict(payload["model"])
+    return model.eval(), cfg

@@ -1,0 +1,223 @@
+"""The MAD world model (paper section III-B.2) and its variants, with the loss of paper eq. (8)-(11).
+
+Inputs per step: the depth image and the 9-d sensory vector ``[v_tar, v, up]`` (local frame), the previous action
+(normalised to [-1, 1]). Targets per step: the occupancy and visibility maps (``target="grids"``, MAD) or the depth
+image (``target="depth"``, the vanilla DreamerV3 baseline), the sensory vector, reward and continuation flag.
+
+Loss (summed over voxels / pixels / dimensions, averaged over batch and time)::
+
+    L = recon + 0.5 max(1, KL[sg(q) || p]) + 0.1 max(1, KL[q || sg(p)])
+    recon = BCE(occ_hat, occ) on visible voxels + BCE(vis_hat, vis) + symlog-MSE(sensory)
+            + two-hot CE(reward) + BCE(continue)          (free bits per sample and step)
+
+Variants (one switch each, :class:`WorldModelConfig`): the reconstruction ``target``; ``sensory_encoder`` off
+(depth-only input); ``sensory_decoder`` on ``attached`` or ``detached`` (h, z) (the paper's reconstruction study);
+``task_agnostic`` (no reward decoder and the target-directed velocity neither input nor target: the recipe for
+MAD-PPO / MAD-SHAC); ``depth_decoder="detached"`` for pictures only.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from mad.config import ConfigError, check_choice, check_range
+from mad.models.distributions import TwoHot, categorical_kl, free_bits_kl, symexp, symlog
+from mad.models.networks import MLP, DepthDecoder, DepthEncoder
+from mad.models.rssm import RSSM, State
+
+TARGET_VELOCITY = slice(0, 3)  # of the 9-d sensory vector [v_tar, v, up]
+VELOCITY = slice(3, 6)
+UP = slice(6, 9)
+LOSS_TERMS = ("occupancy", "visibility", "depth", "sensory", "reward", "continuation", "dynamics", "representation")
+
+
+@dataclass
+class WorldModelConfig:
+    target: str = "grids"  # reconstruction target: "grids" (MAD: occupancy + visibility) or "depth" (DreamerV3)
+    sensory_encoder: bool = True  # encode the sensory vector (off: depth-only input)
+    sensory_decoder: str = "attached"  # "attached" / "detached" (h, z) input, or "off"
+    task_agnostic: bool = False  # no reward decoder; target velocity neither model input nor target (MAD-PPO/SHAC)
+    depth_decoder: str = "off"  # with target=grids: "off" or "detached" (visualisation only)
+    deter: int = 256  # GRU state size
+    groups: int = 16  # categorical latents ...
+    classes: int = 16  # ... of this many classes each
+    units: int = 256  # hidden units of the MLPs
+    layers: int = 2  # hidden layers of the heads
+    grid_units: int = 256  # hidden units of the occupancy / visibility heads
+    cnn_channels: int = 16  # first conv stage width (doubles per stage)
+    cnn_stages: int = 3
+    embed: int = 256  # depth feature size
+    sensory_embed: int = 64
+    unimix: float = 0.01
+    reward_bins: int = 255
+    kl_dynamics: float = 0.5
+    kl_representation: float = 0.1
+    free_bits: float = 1.0
+    recon_scale: float = 1.0
+    lr: float = 1e-4
+    eps: float = 1e-8
+    grad_clip: float = 1000.0
+
+    def __post_init__(self) -> None:
+        check_choice("model.target", self.target, ("grids", "depth"))
+        check_choice("model.sensory_decoder", self.sensory_decoder, ("attached", "detached", "off"))
+        check_choice("model.depth_decoder", self.depth_decoder, ("off", "detached"))
+        for name in ("deter", "groups", "classes", "units", "grid_units", "cnn_channels", "embed", "sensory_embed"):
+            check_range(f"model.{name}", getattr(self, name), 1, 1 << 16)
+        check_range("model.layers", self.layers, 0, 16)
+        check_range("model.cnn_stages", self.cnn_stages, 1, 6)
+        check_range("model.unimix", self.unimix, 0.0, 1.0)
+        check_range("model.reward_bins", self.reward_bins, 2, 4096)
+        for name in ("kl_dynamics", "kl_representation", "free_bits", "recon_scale"):
+            check_range(f"model.{name}", getattr(self, name), 0.0, 1e3)
+        check_range("model.lr", self.lr, 1e-8, 1.0)
+        check_range("model.eps", self.eps, 0.0, 1.0)
+        check_range("model.grad_clip", self.grad_clip, 1e-6, 1e9)
+        if self.target == "depth" and self.depth_decoder != "off":
+            raise ConfigError("model.depth_decoder must be off with model.target=depth (depth is the main target)")
+
+    @property
+    def sensory_dims(self) -> list[int]:
+        """Indices of the 9-d sensory vector the model sees and reconstructs."""
+        return list(range(3, 9)) if self.task_agnostic else list(range(9))
+
+
+@dataclass(frozen=True)
+class Spaces:
+    """What the model is built for: image size and range, sensory and action sizes, voxel count."""
+
+    height: int = 18
+    width: int = 32
+    max_range: float = 5.0
+    sensory: int = 9
+    actions: int = 3
+    n_voxels: int = 4000
+
+
+class WorldModel(nn.Module):
+    def __init__(self, cfg: WorldModelConfig, spaces: Spaces = Spaces()):
+        super().__init__()
+        self.cfg, self.spaces = cfg, spaces
+        self.sensory_dims = cfg.sensory_dims
+        n_sensory = len(self.sensory_dims)
+        self.image_encoder = DepthEncoder(
+            spaces.height, spaces.width, spaces.max_range, cfg.cnn_channels, cfg.cnn_stages, cfg.embed
+        )
+        embed = cfg.embed
+        self.sensory_encoder = None
+        if cfg.sensory_encoder:
+            self.sensory_encoder = MLP(n_sensory, 0, cfg.sensory_embed, 2)
+            embed += cfg.sensory_embed
+        self.rssm = RSSM(embed, spaces.actions, cfg.deter, cfg.groups, cfg.classes, cfg.units, cfg.unimix)
+        feature = self.rssm.feature_size
+        grids = cfg.target == "grids"
+        self.occupancy_head = MLP(feature, spaces.n_voxels, cfg.grid_units, cfg.layers) if grids else None
+        self.visibility_head = MLP(feature, spaces.n_voxels, cfg.grid_units, cfg.layers) if grids else None
+        has_depth = cfg.target == "depth" or cfg.depth_decoder == "detached"
+        self.depth_head = (
+            DepthDecoder(feature, spaces.height, spaces.width, cfg.cnn_channels, cfg.cnn_stages) if has_depth else None
+        )
+        self.sensory_head = MLP(feature, n_sensory, cfg.units, cfg.layers) if cfg.sensory_decoder != "off" else None
+        self.reward_head = None if cfg.task_agnostic else MLP(feature, cfg.reward_bins, cfg.units, cfg.layers)
+        self.continuation_head = MLP(feature, 1, cfg.units, cfg.layers)
+        if self.reward_head is not None:  # DreamerV3: zero-initialised output layers of the reward head
+            nn.init.zeros_(self.reward_head[-1].weight)
+            nn.init.zeros_(self.reward_head[-1].bias)
+        self.two_hot = TwoHot(cfg.reward_bins)
+
+    # --------------------------------------------------------------------------------------------- forward
+    def encode(self, depth: Tensor, sensory: Tensor) -> Tensor:
+        """Observation embedding [..., E] from depth [..., H, W] (m) and the 9-d sensory vector [..., 9]."""
+        x = self.image_encoder(depth)
+        if self.sensory_encoder is not None:
+            x = torch.cat([x, self.sensory_encoder(symlog(sensory[..., self.sensory_dims]))], -1)
+        return x
+
+    def observe(self, batch: dict[str, Tensor], state: State | None = None, sample: bool = True):
+        """(posteriors, priors) [B, T] of a batch of sequences (keys of :meth:`loss`)."""
+        embed = self.encode(batch["depth"], batch["proprioception"])
+        return self.rssm.observe(embed, batch["action"], batch["is_first"], state, sample)
+
+    def decode(self, feature: Tensor) -> dict[str, Tensor]:
+        """Head outputs of features [..., F]: logits of ``occupancy`` / ``visibility`` [..., V], ``depth``
+        [..., H, W] (m), ``sensory`` [..., S] (the model's sensory dims, decoded), ``reward`` and
+        ``continuation`` (probability), where the heads exist."""
+        out = {}
+        detached = feature.detach()
+        if self.occupancy_head is not None:
+            out["occupancy"] = self.occupancy_head(feature)
+            out["visibility"] = self.visibility_head(feature)
+        if self.depth_head is not None:
+            source = feature if self.cfg.target == "depth" else detached
+            out["depth"] = self.depth_head(source) * self.spaces.max_range
+        if self.sensory_head is not None:
+            source = detached if self.cfg.sensory_decoder == "detached" else feature
+            out["sensory"] = symexp(self.sensory_head(source))
+        if self.reward_head is not None:
+            out["reward"] = self.two_hot.mean(self.reward_head(feature))
+        out["continuation"] = torch.sigmoid(self.continuation_head(feature)[..., 0])
+        return out
+
+    # ------------------------------------------------------------------------------------------------ loss
+    def loss(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, Tensor], State]:
+        """Paper eq. (8)-(11) on a batch of sequences [B, T, ...]: ``depth`` (m), ``proprioception`` [.., 9],
+        ``action`` (previous action, normalised), ``reward``, ``continuation`` (0 after a termination),
+        ``is_first`` (bool), and with target=grids ``occupancy`` / ``visibility`` (bool [B, T, V]).
+
+        Returns (total loss, every term and KL value averaged over batch and time, posteriors)."""
+        cfg = self.cfg
+        posterior, prior = self.observe(batch)
+        feature = posterior.feature
+        detached = feature.detach()
+        terms: dict[str, Tensor] = {}
+        if self.occupancy_head is not None:
+            visible = batch["visibility"].to(feature.dtype)
+            occupied = batch["occupancy"].to(feature.dtype)
+            occupancy_bce = F.binary_cross_entropy_with_logits(self.occupancy_head(feature), occupied, reduction="none")
+            terms["occupancy"] = (occupancy_bce * visible).sum(-1)  # only voxels seen so far (eq. 10)
+            terms["visibility"] = F.binary_cross_entropy_with_logits(
+                self.visibility_head(feature), visible, reduction="none"
+            ).sum(-1)
+        if self.depth_head is not None:
+            source = feature if cfg.target == "depth" else detached
+            target = batch["depth"] / self.spaces.max_range
+            terms["depth"] = (self.depth_head(source) - target).square().sum((-2, -1))
+        if self.sensory_head is not None:
+            source = detached if cfg.sensory_decoder == "detached" else feature
+            target = symlog(batch["proprioception"][..., self.sensory_dims])
+            terms["sensory"] = (self.sensory_head(source) - target).square().sum(-1)
+        if self.reward_head is not None:
+            terms["reward"] = self.two_hot.loss(self.reward_head(feature), batch["reward"])
+        terms["continuation"] = F.binary_cross_entropy_with_logits(
+            self.continuation_head(feature)[..., 0], batch["continuation"].to(feature.dtype), reduction="none"
+        )
+        recon = sum(terms.values())
+        post_probs, prior_probs = self.rssm.probs(posterior.logits), self.rssm.probs(prior.logits)
+        kl_dynamics = categorical_kl(post_probs.detach(), prior_probs)
+        kl_representation = categorical_kl(post_probs, prior_probs.detach())
+        terms["dynamics"] = free_bits_kl(kl_dynamics, cfg.free_bits)
+        terms["representation"] = free_bits_kl(kl_representation, cfg.free_bits)
+        total = (
+            cfg.recon_scale * recon
+            + cfg.kl_dynamics * terms["dynamics"]
+            + cfg.kl_representation * terms["representation"]
+        ).mean()
+        metrics = {f"loss/{name}": value.mean().detach() for name, value in terms.items()}
+        metrics["loss/total"] = total.detach()
+        metrics["kl"] = kl_dynamics.mean().detach()
+        metrics["posterior_entropy"] = -(post_probs * post_probs.log()).sum((-2, -1)).mean().detach()
+        return total, metrics, posterior
+
+    def parameter_counts(self) -> dict[str, int]:
+        """Parameters per component and in total."""
+        counts = {
+            name: sum(p.numel() for p in module.parameters())
+            for name, module in self.named_children()
+            if module is not None and any(True for _ in module.parameters())
+        }
+        counts["total"] = sum(p.numel() for p in self.parameters())
+        return counts

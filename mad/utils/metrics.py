@@ -1,0 +1,55 @@
+"""Metric logging: one JSON line per record in ``metrics.jsonl`` and the same scalars in TensorBoard."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import torch
+
+
+class MetricLogger:
+    """``log(step, {name: value})`` appends ``{"step": step, name: value, ...}`` to ``run_dir/metrics.jsonl``
+    (flushed per record, so a killed run keeps everything logged so far) and writes TensorBoard scalars."""
+
+    def __init__(self, run_dir: str | Path, tensorboard: bool = True):
+        self.run_dir = Path(run_dir)
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        self.path = self.run_dir / "metrics.jsonl"
+        self._file = self.path.open("a")
+        self._writer = None
+        if tensorboard:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self._writer = SummaryWriter(str(self.run_dir / "tensorboard"))
+
+    def log(self, step: int, metrics: dict[str, float | torch.Tensor]) -> dict[str, float]:
+        record = {name: _scalar(value) for name, value in metrics.items()}
+        self._file.write(json.dumps({"step": int(step), **record}) + "\n")
+        self._file.flush()
+        if self._writer is not None:
+            for name, value in record.items():
+                if math.isfinite(value):
+                    self._writer.add_scalar(name, value, int(step))
+        return record
+
+    def close(self) -> None:
+        self._file.close()
+        if self._writer is not None:
+            self._writer.close()
+
+
+def _scalar(value: float | torch.Tensor) -> float:
+    return float(value.detach().float().mean()) if isinstance(value, torch.Tensor) else float(value)
+
+
+def read_metrics(path: str | Path) -> list[dict[str, float]]:
+    """All records of a ``metrics.jsonl`` file (a truncated last line from a killed run is skipped)."""
+    records = []
+    for line in Path(path).read_text().splitlines():
+        try:
+            records.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue
+    return records

@@ -1,0 +1,90 @@
+"""Sequence replay: episode boundaries, ring-buffer order, packing, windows, state round trip."""
+
+from __future__ import annotations
+
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from mad.algos.replay import Replay
+
+N_VOXELS = 20
+
+
+def _replay(capacity=60, n_envs=3):
+    return Replay(capacity, n_envs, (2, 3), 9, 3, N_VOXELS)
+
+
+def _entry(n, step, first):
+    """Entries whose fields encode (env, step) so that sampled windows can be checked for order."""
+    env = torch.arange(n, dtype=torch.float32)
+    return {
+        "depth": (env * 1000 + step)[:, None, None].expand(n, 2, 3) / 1024,
+        "proprioception": torch.stack([env, torch.full((n,), float(step))] + [torch.zeros(n)] * 7, -1),
+        "action": torch.zeros(n, 3),
+        "reward": torch.full((n,), float(step)),
+        "continuation": torch.ones(n, dtype=torch.bool),
+        "is_first": first,
+        "occupancy": (torch.arange(N_VOXELS) < step % N_VOXELS).expand(n, N_VOXELS),
+        "visibility": torch.ones(n, N_VOXELS, dtype=torch.bool),
+    }
+
+
+@given(st.integers(0, 10_000), st.integers(2, 12), st.integers(20, 90))
+@settings(max_examples=25, deadline=None)
+def test_windows_are_consecutive_and_flag_every_episode_start(seed, length, steps):
+    g = torch.Generator().manual_seed(seed)
+    replay = _replay(capacity=60, n_envs=3)
+    first_steps = set()
+    for step in range(steps):  # env-independent steps so that an entry's step identifies its position
+        first = torch.rand(3, generator=g) < 0.1
+        if step == 0:
+            first[:] = True
+        for env in first.nonzero()[:, 0].tolist():
+            first_steps.add((env, step))
+        replay.add(_entry(3, step, first))
+    if length > replay.length:
+        return
+    batch = replay.sample(16, length, torch.Generator().manual_seed(seed))
+    env = batch["proprioception"][..., 0].long()
+    step = batch["proprioception"][..., 1].long()
+    assert (env == env[:, :1]).all()  # one env per window
+    assert ((step[:, 1:] - step[:, :-1]) == 1).all()  # consecutive entries, oldest first (ring order)
+    assert (step >= steps - replay.length).all()  # only entries still in the ring
+    assert batch["is_first"][:, 0].all()
+    for b in range(16):
+        for t in range(length):
+            if (int(env[b, t]), int(step[b, t])) in first_steps:
+                assert batch["is_first"][b, t]  # no window crosses an episode start without the reset flag
+    assert torch.equal(batch["reward"], step.float())
+    assert torch.equal(batch["occupancy"], torch.arange(N_VOXELS) < (step % N_VOXELS)[..., None])
+    assert torch.allclose(batch["depth"][..., 0, 0], (env * 1000 + step).float() / 1024, atol=1e-2)
+
+
+def test_partial_adds_and_windows_inside_episodes():
+    replay = _replay(capacity=30, n_envs=3)
+    replay.add(_entry(3, 0, torch.ones(3, dtype=torch.bool)))
+    for step in range(1, 9):
+        replay.add(_entry(3, step, torch.zeros(3, dtype=torch.bool)))
+    replay.add(_entry(1, 9, torch.ones(1, dtype=torch.bool)), torch.tensor([1]))  # env 1 starts a new episode
+    assert replay.count.tolist() == [9, 10, 9]
+    windows = replay.windows(4, stride=2)
+    inside = ~windows["is_first"][:, 1:].any(1)
+    assert inside.all()
+    assert replay.size == 28
+    assert replay.bytes_per_entry == 2 * 3 * 2 + 9 * 4 + 3 * 4 + 4 + 1 + 1 + 2 * 3
+
+
+def test_state_dict_round_trip():
+    replay = _replay()
+    for step in range(7):
+        replay.add(_entry(3, step, torch.full((3,), step == 0)))
+    other = _replay()
+    other.load_state_dict(replay.state_dict())
+    g1, g2 = torch.Generator().manual_seed(5), torch.Generator().manual_seed(5)
+    a, b = replay.sample(4, 3, g1), other.sample(4, 3, g2)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_default_bytes_per_entry():
+    assert Replay(100, 1, (18, 32), 9, 3, 4000).bytes_per_entry == 2206

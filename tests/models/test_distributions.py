@@ -1,0 +1,81 @@
+"""Two-hot, symlog, categorical latents and free bits against closed forms."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from mad.models.distributions import (
+    TwoHot,
+    categorical_kl,
+    categorical_sample,
+    free_bits_kl,
+    symexp,
+    symlog,
+    unimix_probs,
+)
+
+
+@given(st.lists(st.floats(-1e6, 1e6, allow_nan=False), min_size=1, max_size=32))
+@settings(max_examples=50, deadline=None)
+def test_symlog_symexp_inverse(values):
+    x = torch.tensor(values, dtype=torch.float64)
+    assert torch.allclose(symexp(symlog(x)), x, rtol=1e-9, atol=1e-9)
+
+
+@given(st.lists(st.floats(-1e4, 1e4, allow_nan=False), min_size=1, max_size=32))
+@settings(max_examples=50, deadline=None)
+def test_two_hot_round_trip(values):
+    two_hot = TwoHot(255)
+    target = torch.tensor(values, dtype=torch.float32)
+    weights = two_hot.encode(target)
+    assert torch.allclose(weights.sum(-1), torch.ones_like(target))
+    assert ((weights > 0).sum(-1) <= 2).all() and (weights >= 0).all()
+    assert torch.allclose(two_hot.decode(weights), target, rtol=1e-4, atol=1e-4)
+
+
+def test_two_hot_hand_case_and_clamp():
+    two_hot = TwoHot(bins=5, low=-2.0, high=2.0)  # bins at symlog values -2, -1, 0, 1, 2
+    weights = two_hot.encode(torch.tensor([symexp(torch.tensor(0.25)).item(), 1e9]))
+    assert torch.allclose(weights[0], torch.tensor([0.0, 0.0, 0.75, 0.25, 0.0]))
+    assert torch.allclose(weights[1], torch.tensor([0.0, 0.0, 0.0, 0.0, 1.0]))  # clamped to the last bin
+    logits = torch.log(torch.tensor([0.0, 0.0, 0.75, 0.25, 0.0]) + 1e-30)
+    assert (
+        abs(
+            two_hot.loss(logits, torch.tensor(symexp(torch.tensor(0.25)).item())).item()
+            - (-(0.75 * math.log(0.75) + 0.25 * math.log(0.25)))
+        )
+        < 1e-5
+    )
+
+
+def test_unimix_and_straight_through_sample():
+    logits = torch.tensor([[[50.0, 0.0, 0.0, 0.0]]], requires_grad=True)
+    probs = unimix_probs(logits, 0.01)
+    assert torch.allclose(probs, torch.tensor([[[0.9925, 0.0025, 0.0025, 0.0025]]]), atol=1e-6)
+    sample = categorical_sample(logits, 0.01, torch.Generator().manual_seed(0))
+    assert torch.allclose(sample.detach().sum(-1), torch.ones(1, 1))
+    (sample * torch.tensor([1.0, 2.0, 3.0, 4.0])).sum().backward()
+    assert logits.grad is not None and logits.grad.abs().sum() > 0  # gradient flows through the probabilities
+
+
+def test_kl_and_free_bits():
+    p = torch.tensor([[0.5, 0.5], [0.9, 0.1]])
+    q = torch.tensor([[0.25, 0.75], [0.5, 0.5]])
+    expected = sum(
+        pi * math.log(pi / qi)
+        for row_p, row_q in zip(p.tolist(), q.tolist(), strict=True)
+        for pi, qi in zip(row_p, row_q, strict=True)
+    )
+    kl = categorical_kl(p, q)
+    assert abs(kl.item() - expected) < 1e-6
+    assert categorical_kl(p, p).abs().item() < 1e-7
+    # free bits: per sample, below the floor the value is the floor and the gradient is zero
+    values = torch.tensor([0.3, 2.5], requires_grad=True)
+    clipped = free_bits_kl(values, 1.0)
+    assert clipped.tolist() == [1.0, 2.5]
+    clipped.sum().backward()
+    assert values.grad.tolist() == [0.0, 1.0]

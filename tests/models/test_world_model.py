@@ -1,0 +1,183 @@
+"""World model: shapes of every variant, the masked occupancy loss, KL balancing, gradients of detached heads."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+import torch
+
+from mad.config import ConfigError
+from mad.models.distributions import categorical_kl
+from mad.models.world_model import Spaces, WorldModel, WorldModelConfig
+
+TINY = WorldModelConfig(
+    deter=16, groups=4, classes=4, units=16, layers=1, grid_units=16, cnn_channels=4, embed=16, sensory_embed=8
+)
+SPACES = Spaces(height=18, width=32, n_voxels=120)
+
+
+def _batch(b=2, t=5, seed=0, spaces=SPACES):
+    g = torch.Generator().manual_seed(seed)
+    return {
+        "depth": 5 * torch.rand(b, t, spaces.height, spaces.width, generator=g),
+        "proprioception": torch.randn(b, t, 9, generator=g),
+        "action": 2 * torch.rand(b, t, 3, generator=g) - 1,
+        "reward": torch.randn(b, t, generator=g),
+        "continuation": torch.rand(b, t, generator=g) > 0.2,
+        "is_first": torch.zeros(b, t, dtype=torch.bool),
+        "occupancy": torch.rand(b, t, spaces.n_voxels, generator=g) < 0.2,
+        "visibility": torch.rand(b, t, spaces.n_voxels, generator=g) < 0.5,
+    }
+
+
+VARIANTS = {
+    "mad": {},
+    "depth-target": {"target": "depth"},
+    "no-sensory-encoder": {"sensory_encoder": False},
+    "sensory-detached": {"sensory_decoder": "detached"},
+    "sensory-off": {"sensory_decoder": "off"},
+    "task-agnostic": {"task_agnostic": True},
+    "depth-for-pictures": {"depth_decoder": "detached"},
+}
+
+
+@pytest.mark.parametrize("variant", list(VARIANTS))
+def test_shapes_of_every_variant(variant):
+    cfg = dataclasses.replace(TINY, **VARIANTS[variant])
+    model = WorldModel(cfg, SPACES)
+    batch = _batch()
+    loss, metrics, posterior = model.loss(batch)
+    assert loss.shape == () and torch.isfinite(loss)
+    loss.backward()
+    assert posterior.deter.shape == (2, 5, 16) and posterior.stoch.shape == (2, 5, 4, 4)
+    out = model.decode(posterior.feature)
+    grids = cfg.target == "grids"
+    assert ("occupancy" in out) == grids and ("loss/occupancy" in metrics) == grids
+    if grids:
+        assert out["occupancy"].shape == out["visibility"].shape == (2, 5, 120)
+    assert ("depth" in out) == (cfg.target == "depth" or cfg.depth_decoder == "detached")
+    if "depth" in out:
+        assert out["depth"].shape == (2, 5, 18, 32)
+    sensory = 6 if cfg.task_agnostic else 9
+    if cfg.sensory_decoder != "off":
+        assert out["sensory"].shape == (2, 5, sensory)
+    assert ("reward" in out) == (not cfg.task_agnostic)
+    assert out["continuation"].shape == (2, 5)
+    assert {"loss/dynamics", "loss/representation", "loss/continuation", "loss/total"} <= set(metrics)
+
+
+def test_invalid_variants():
+    with pytest.raises(ConfigError, match=r"model\.target"):
+        WorldModelConfig(target="pixels")
+    with pytest.raises(ConfigError, match="depth_decoder"):
+        WorldModelConfig(target="depth", depth_decoder="detached")
+
+
+def test_task_agnostic_model_ignores_target_velocity():
+    model = WorldModel(dataclasses.replace(TINY, task_agnostic=True), SPACES)
+    batch = _batch()
+    other = {**batch, "proprioception": batch["proprioception"].clone()}
+    other["proprioception"][..., 0:3] += 10.0  # the target-directed velocity
+    torch.manual_seed(0)
+    first, _, _ = model.loss(batch)
+    torch.manual_seed(0)
+    second, _, _ = model.loss(other)
+    assert torch.equal(first, second)
+
+
+class _FixedLogits(torch.nn.Module):
+    """A stand-in occupancy head that returns its own logits parameter [B, T, V]."""
+
+    def __init__(self, logits):
+        super().__init__()
+        self.logits = torch.nn.Parameter(logits)
+
+    def forward(self, feature):
+        return self.logits
+
+
+def test_occupancy_loss_ignores_invisible_voxels():
+    """Changing the occupancy logits (or targets) of voxels outside the VGM changes nothing; the gradient of the
+    loss with respect to those logits is exactly zero."""
+    model = WorldModel(TINY, SPACES)
+    batch = _batch()
+    invisible = ~batch["visibility"]
+    logits = torch.randn(2, 5, 120, generator=torch.Generator().manual_seed(3))
+    model.occupancy_head = _FixedLogits(logits.clone())
+
+    def occupancy_term(batch, logits):
+        model.occupancy_head.logits.data.copy_(logits)
+        torch.manual_seed(1)
+        return model.loss(batch)[1]["loss/occupancy"]
+
+    base = occupancy_term(batch, logits)
+    assert base > 0
+    assert torch.equal(base, occupancy_term(batch, torch.where(invisible, 50 * torch.randn_like(logits), logits)))
+    flipped = {**batch, "occupancy": torch.where(invisible, ~batch["occupancy"], batch["occupancy"])}
+    assert torch.equal(base, occupancy_term(flipped, logits))
+    assert not torch.equal(base, occupancy_term(batch, torch.where(invisible, logits, logits + 1.0)))
+    model.occupancy_head.logits.data.copy_(logits)
+    torch.manual_seed(1)
+    model.loss(batch)[0].backward()
+    grad = model.occupancy_head.logits.grad
+    assert (grad[invisible] == 0).all() and (grad[~invisible] != 0).all()
+
+
+def test_kl_balance_gradients():
+    """The dynamics term trains only the prior, the representation term only the posterior (stop-gradients). One
+    step, so that the prior does not depend on earlier posterior samples through the recurrence."""
+    model = WorldModel(dataclasses.replace(TINY, free_bits=0.0), SPACES)
+    batch = _batch(t=1)
+    prior_head = list(model.rssm.prior_head.parameters())
+    posterior_head = list(model.rssm.posterior_head.parameters())
+    posterior, prior = model.observe(batch)
+    post_probs, prior_probs = model.rssm.probs(posterior.logits), model.rssm.probs(prior.logits)
+    dynamics = categorical_kl(post_probs.detach(), prior_probs).mean()
+    grads = torch.autograd.grad(dynamics, posterior_head + prior_head, allow_unused=True, retain_graph=True)
+    assert all(g is None or g.abs().sum() == 0 for g in grads[: len(posterior_head)])
+    assert any(g is not None and g.abs().sum() > 0 for g in grads[len(posterior_head) :])
+    representation = categorical_kl(post_probs, prior_probs.detach()).mean()
+    grads = torch.autograd.grad(representation, posterior_head + prior_head, allow_unused=True)
+    assert any(g is not None and g.abs().sum() > 0 for g in grads[: len(posterior_head)])
+    assert all(g is None or g.abs().sum() == 0 for g in grads[len(posterior_head) :])
+    _, metrics, _ = model.loss(batch)
+    assert torch.allclose(metrics["loss/dynamics"], metrics["kl"])  # free bits 0: the raw KL
+
+
+def test_free_bits_remove_small_kl_gradients():
+    """With a free-bits floor above every per-step KL the KL terms give no gradient at all."""
+    model = WorldModel(dataclasses.replace(TINY, free_bits=1e3, recon_scale=0.0), SPACES)
+    loss, metrics, _ = model.loss(_batch())
+    assert torch.allclose(metrics["loss/dynamics"], torch.tensor(1e3))
+    loss.backward()
+    assert all(p.grad is None or p.grad.abs().sum() == 0 for p in model.parameters())
+
+
+def test_detached_sensory_decoder_does_not_train_the_representation():
+    model = WorldModel(dataclasses.replace(TINY, sensory_decoder="detached"), SPACES)
+    _, _, posterior = model.loss(_batch())
+    out = model.sensory_head(posterior.feature.detach())
+    grads = torch.autograd.grad(out.sum(), list(model.image_encoder.parameters()), allow_unused=True)
+    assert all(g is None for g in grads)
+    attached = WorldModel(TINY, SPACES)
+    _, _, posterior = attached.loss(_batch())
+    grads = torch.autograd.grad(
+        attached.sensory_head(posterior.feature).sum(), list(attached.image_encoder.parameters()), allow_unused=True
+    )
+    assert any(g is not None and g.abs().sum() > 0 for g in grads)
+
+
+def test_episode_start_resets_the_state():
+    """is_first at step t: the posterior from t on does not depend on anything before t."""
+    model = WorldModel(TINY, SPACES)
+    batch = _batch(b=1, t=6)
+    batch["is_first"][:, 3] = True
+    changed = {k: v.clone() for k, v in batch.items()}
+    changed["depth"][:, :3] = 0.5
+    changed["proprioception"][:, :3] = 3.0
+    changed["action"][:, :4] = 0.9  # includes the action into step 3, which the reset zeroes
+    first, _ = model.observe(batch, sample=False)
+    second, _ = model.observe(changed, sample=False)
+    assert torch.allclose(first.deter[:, 3:], second.deter[:, 3:])
+    assert not torch.allclose(first.deter[:, :3], second.deter[:, :3])
