@@ -41,6 +41,7 @@ def build_parser() -> argparse.ArgumentParser:
     viz_commands = viz.add_subparsers(dest="viz_command", required=True, metavar="WHAT")
     _add_viz_rollout(viz_commands)
     _add_viz_grid(viz_commands)
+    _add_viz_wm(viz_commands)
     return parser
 
 
@@ -158,7 +159,7 @@ def _cmd_train_wm(args: argparse.Namespace) -> int:
     else:
         cfg = load_config(WorldModelTrainConfig, f"wm/{args.preset}", overrides)
     trainer = WorldModelTrainer(cfg, args.run_dir, resume=args.resume)
-    print(json.dumps({"run_dir": args.run_dir, "parameters": trainer.model.parameter_counts()["total"]}))
+    print(json.dumps({"run_dir": args.run_dir, "parameters": trainer.model.parameter_counts()}))
     evaluation = trainer.train()
     print(json.dumps({"env_steps": trainer.env_steps, "updates": trainer.updates, **evaluation}))
     return 0
@@ -252,6 +253,54 @@ def _cmd_viz_grid(args: argparse.Namespace) -> int:
     if args.gif is not None:
         summary["gif"] = str(animate_grid(data, args.gif, env=args.env, step=args.step, max_frames=args.frames))
     print(json.dumps(summary))
+    return 0
+
+
+# --------------------------------------------------------------------------------------------------- viz wm
+def _add_viz_wm(commands) -> None:
+    p = commands.add_parser(
+        "wm",
+        help="imagined rollout of a world model: prior vs posterior vs truth",
+        description="Fly one held-out sequence (the run's behaviour policy, seed + 2000) and draw depth and "
+        "maps of the open-loop prior prediction, the posterior reconstruction and the ground truth (PNG).",
+    )
+    p.add_argument("checkpoint", metavar="CHECKPOINT", help="checkpoint.pt of a 'mad train-wm' run")
+    p.add_argument("--out", required=True, metavar="FILE.png", help="output image")
+    p.add_argument("--window", type=int, default=0, help="which held-out sequence (default: %(default)s)")
+    p.add_argument("--columns", type=int, default=8, help="time steps drawn (default: %(default)s)")
+    p.add_argument("--curves", metavar="FILE.png", help="also draw the run's learning curves (metrics.jsonl beside it)")
+    p.set_defaults(func=_cmd_viz_wm)
+
+
+def _cmd_viz_wm(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from mad.algos.world_model_trainer import evaluation_set, load_world_model
+    from mad.eval.world_model_viz import imagination_figure
+    from mad.sim.gridmap import Grid
+
+    model, cfg = load_world_model(args.checkpoint)
+    cfg = dataclasses.replace(cfg, eval_envs=2, eval_steps=120, seed=cfg.seed + 1000)
+    windows = evaluation_set(cfg)
+    count = windows["depth"].shape[0]
+    if not 0 <= args.window < count:
+        raise ValueError(f"--window={args.window} is out of range; allowed [0, {count - 1}]")
+    window = {key: value[args.window : args.window + 1] for key, value in windows.items()}
+    grid = Grid(cfg.env.grid)
+    z_centres = grid.axis_centers[2].numpy()
+    path = imagination_figure(model, window, grid.shape, z_centres, args.out, cfg.context, args.columns)
+    result = {"file": str(path), "window": args.window, "windows": count}
+    if args.curves:
+        from pathlib import Path
+
+        from mad.eval.world_model_viz import training_curves_figure
+        from mad.utils.metrics import read_metrics
+
+        metrics = Path(args.checkpoint).parent / "metrics.jsonl"
+        if not metrics.is_file():
+            raise FileNotFoundError(f"--curves: no metrics.jsonl beside {args.checkpoint!r}")
+        result["curves"] = str(training_curves_figure(read_metrics(metrics), args.curves))
+    print(json.dumps(result))
     return 0
 
 

@@ -142,24 +142,37 @@ class WorldModel(nn.Module):
         embed = self.encode(batch["depth"], batch["proprioception"])
         return self.rssm.observe(embed, batch["action"], batch["is_first"], state, sample)
 
-    def decode(self, feature: Tensor) -> dict[str, Tensor]:
-        """Head outputs of features [..., F]: logits of ``occupancy`` / ``visibility`` [..., V], ``depth``
-        [..., H, W] (m), ``sensory`` [..., S] (the model's sensory dims, decoded), ``reward`` and
-        ``continuation`` (probability), where the heads exist."""
-        out = {}
+    def heads(self, feature: Tensor) -> dict[str, Tensor]:
+        """Raw head outputs of features [..., F]: ``occupancy`` / ``visibility`` logits [..., V], ``depth``
+        (normalised by the range) [..., H, W], ``sensory`` (symlog) [..., S], ``reward`` two-hot logits,
+        ``continuation`` logit; detached heads read ``feature.detach()``."""
+        cfg = self.cfg
         detached = feature.detach()
+        out = {}
         if self.occupancy_head is not None:
             out["occupancy"] = self.occupancy_head(feature)
             out["visibility"] = self.visibility_head(feature)
         if self.depth_head is not None:
-            source = feature if self.cfg.target == "depth" else detached
-            out["depth"] = self.depth_head(source) * self.spaces.max_range
+            out["depth"] = self.depth_head(feature if cfg.target == "depth" else detached)
         if self.sensory_head is not None:
-            source = detached if self.cfg.sensory_decoder == "detached" else feature
-            out["sensory"] = symexp(self.sensory_head(source))
+            out["sensory"] = self.sensory_head(detached if cfg.sensory_decoder == "detached" else feature)
         if self.reward_head is not None:
-            out["reward"] = self.two_hot.mean(self.reward_head(feature))
-        out["continuation"] = torch.sigmoid(self.continuation_head(feature)[..., 0])
+            out["reward"] = self.reward_head(feature)
+        out["continuation"] = self.continuation_head(feature)[..., 0]
+        return out
+
+    def decode(self, feature: Tensor) -> dict[str, Tensor]:
+        """Predictions from features [..., F]: ``occupancy`` / ``visibility`` logits [..., V], ``depth`` [..., H, W]
+        (m), ``sensory`` [..., S] (the model's sensory dims), ``reward`` (mean) and ``continuation`` (probability),
+        where the heads exist."""
+        out = self.heads(feature)
+        if "depth" in out:
+            out["depth"] = out["depth"] * self.spaces.max_range
+        if "sensory" in out:
+            out["sensory"] = symexp(out["sensory"])
+        if "reward" in out:
+            out["reward"] = self.two_hot.mean(out["reward"])
+        out["continuation"] = torch.sigmoid(out["continuation"])
         return out
 
     # ------------------------------------------------------------------------------------------------ loss
@@ -171,29 +184,27 @@ class WorldModel(nn.Module):
         Returns (total loss, every term and KL value averaged over batch and time, posteriors)."""
         cfg = self.cfg
         posterior, prior = self.observe(batch)
-        feature = posterior.feature
-        detached = feature.detach()
+        out = self.heads(posterior.feature)
+        dtype = posterior.deter.dtype
         terms: dict[str, Tensor] = {}
-        if self.occupancy_head is not None:
-            visible = batch["visibility"].to(feature.dtype)
-            occupied = batch["occupancy"].to(feature.dtype)
-            occupancy_bce = F.binary_cross_entropy_with_logits(self.occupancy_head(feature), occupied, reduction="none")
+        if "occupancy" in out:
+            visible = batch["visibility"].to(dtype)
+            occupancy_bce = F.binary_cross_entropy_with_logits(
+                out["occupancy"], batch["occupancy"].to(dtype), reduction="none"
+            )
             terms["occupancy"] = (occupancy_bce * visible).sum(-1)  # only voxels seen so far (eq. 10)
-            terms["visibility"] = F.binary_cross_entropy_with_logits(
-                self.visibility_head(feature), visible, reduction="none"
-            ).sum(-1)
-        if self.depth_head is not None:
-            source = feature if cfg.target == "depth" else detached
-            target = batch["depth"] / self.spaces.max_range
-            terms["depth"] = (self.depth_head(source) - target).square().sum((-2, -1))
-        if self.sensory_head is not None:
-            source = detached if cfg.sensory_decoder == "detached" else feature
+            terms["visibility"] = F.binary_cross_entropy_with_logits(out["visibility"], visible, reduction="none").sum(
+                -1
+            )
+        if "depth" in out:
+            terms["depth"] = (out["depth"] - batch["depth"] / self.spaces.max_range).square().sum((-2, -1))
+        if "sensory" in out:
             target = symlog(batch["proprioception"][..., self.sensory_dims])
-            terms["sensory"] = (self.sensory_head(source) - target).square().sum(-1)
-        if self.reward_head is not None:
-            terms["reward"] = self.two_hot.loss(self.reward_head(feature), batch["reward"])
+            terms["sensory"] = (out["sensory"] - target).square().sum(-1)
+        if "reward" in out:
+            terms["reward"] = self.two_hot.loss(out["reward"], batch["reward"])
         terms["continuation"] = F.binary_cross_entropy_with_logits(
-            self.continuation_head(feature)[..., 0], batch["continuation"].to(feature.dtype), reduction="none"
+            out["continuation"], batch["continuation"].to(dtype), reduction="none"
         )
         recon = sum(terms.values())
         post_probs, prior_probs = self.rssm.probs(posterior.logits), self.rssm.probs(prior.logits)

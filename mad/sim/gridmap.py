@@ -402,7 +402,7 @@ def current_visibility(
         from mad.sim.gridmap_cpu import mark_segments
 
         index, total, constants = grid._ray_setup_core(*args)
-        return mark_segments(index, total, constants, grid.n_voxels)
+        return mark_segments(index, total, constants, grid.shape)
     if not grid.compiled:
         return _mark(_ray_voxels(*args, trim=True), n, grid.shape, steps)
     # compiled: the setup, then the walk in chunks of _CHUNK steps (one fused kernel each, state in registers);

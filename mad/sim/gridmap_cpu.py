@@ -37,26 +37,34 @@ def _array(tensor: Tensor) -> np.ndarray:
     return tensor.detach().contiguous().numpy()
 
 
-def mark_segments(index: Tensor, total: Tensor, constants: tuple[Tensor, ...], n_voxels: int) -> Tensor:
+def mark_segments(index: Tensor, total: Tensor, constants: tuple[Tensor, ...], shape) -> Tensor:
     """Marks [n, V] bool of the walks set up by ``gridmap._ray_setup_core``: first voxel (global flat index
-    ``env * V + voxel``) ``index`` [n, P], walk length ``total`` [n, P] (-1: nothing) and its constants."""
+    ``env * V + voxel``) ``index`` [n, P], walk length ``total`` [n, P] (-1: nothing) and its constants; ``shape``
+    (X, Y, Z) of the grid."""
     n = index.shape[0]
+    n_voxels = shape[0] * shape[1] * shape[2]
     first_x, first_y, first_z, gap_x, gap_y, gap_z, stride_z, delta_x, delta_y = constants
     marks = torch.zeros(n * n_voxels, dtype=torch.uint8)
     _threads()
     _walk(
         *(_array(t) for t in (index, total, first_x, first_y, first_z, gap_x, gap_y, gap_z)),
         *(_array(t) for t in (delta_x + stride_z, delta_y + stride_z, stride_z)),
+        *shape,
         marks.numpy(),
     )
     return marks.view(torch.bool).view(n, n_voxels)
 
 
 @numba.njit(parallel=True, cache=True, nogil=True, boundscheck=False)
-def _walk(index, total, first_x, first_y, first_z, gap_x, gap_y, gap_z, step_x, step_y, step_z, marks):
+def _walk(index, total, first_x, first_y, first_z, gap_x, gap_y, gap_z, step_x, step_y, step_z, nx, ny, nz, marks):
     """The traversal loop of ``gridmap._walk_chunk``, per ray: ``total`` steps after the first voxel, each moving
-    one voxel along the axis whose next plane crossing ``first_a + k_a * gap_a`` comes first (ties x, y, z)."""
+    one voxel along the axis whose next plane crossing ``first_a + k_a * gap_a`` comes first (ties x, y, z).
+
+    The voxel coordinates are tracked too and a walk stops where it would leave the grid: that can only happen at
+    a measure-zero tie at the segment's end (an end on a voxel edge, resolved by rounding), and it keeps every
+    store inside the env's own block of ``marks``."""
     n, p = index.shape
+    n_voxels = nx * ny * nz
     zero, one = first_x.dtype.type(0), first_x.dtype.type(1)  # counters in the rays' dtype, like the torch walk
     for env in prange(n):
         for ray in range(p):
@@ -64,25 +72,35 @@ def _walk(index, total, first_x, first_y, first_z, gap_x, gap_y, gap_z, step_x, 
             if count < 0:
                 continue
             voxel = int(index[env, ray])
+            local = voxel - env * n_voxels
+            if local < 0 or local >= n_voxels:
+                continue
+            ix, iy, iz = local // (ny * nz), (local // nz) % ny, local % nz
             marks[voxel] = 1
             f_x, f_y, f_z = first_x[env, ray], first_y[env, ray], first_z[env, ray]
             g_x, g_y, g_z = gap_x[env, ray], gap_y[env, ray], gap_z[env, ray]
             s_x, s_y, s_z = int(step_x[env, ray]), int(step_y[env, ray]), int(step_z[env, ray])
+            d_x, d_y, d_z = (1 if s_x > 0 else -1), (1 if s_y > 0 else -1), (1 if s_z > 0 else -1)
             k_x, k_y, k_z = zero, zero, zero  # crossings so far
             t_x, t_y, t_z = f_x, f_y, f_z
             for _ in range(count):
                 if t_x <= t_y and t_x <= t_z:
                     k_x += one
+                    ix += d_x
                     voxel += s_x
                     t_x = f_x + k_x * g_x
                 elif t_y <= t_z:
                     k_y += one
+                    iy += d_y
                     voxel += s_y
                     t_y = f_y + k_y * g_y
                 else:
                     k_z += one
+                    iz += d_z
                     voxel += s_z
                     t_z = f_z + k_z * g_z
+                if ix < 0 or ix >= nx or iy < 0 or iy >= ny or iz < 0 or iz >= nz:
+                    break
                 marks[voxel] = 1
 
 

@@ -603,6 +603,25 @@ def test_backends_give_identical_maps():
             assert torch.equal(maps[0][0], maps[1][0]) and torch.equal(maps[0][1], maps[1][1])
 
 
+def test_numba_walk_never_leaves_its_env_block():
+    """A walk told to take more steps than fit in the grid (as a measure-zero end tie could) stops at the grid
+    face: no store outside the env's own voxels (the kernel writes without bounds checks)."""
+    from mad.sim.gridmap_cpu import mark_segments
+
+    shape = (4, 3, 2)
+    n, v = 2, 24
+    # env 1, ray from voxel (1, 2, 1) stepping +x (stride Y * Z = 6) for 10 steps: only ix = 1, 2, 3 fit
+    index = torch.tensor([[0.0], [v + (1 * 3 + 2) * 2 + 1.0]])
+    total = torch.tensor([[-1.0], [10.0]])
+    far = torch.full((n, 1), 1e20)
+    first_x, gap_x = torch.zeros(n, 1), torch.full((n, 1), 0.1)
+    stride_z, delta_x, delta_y = torch.ones(n, 1), torch.full((n, 1), 5.0), torch.full((n, 1), 1.0)  # +6, +2, +1
+    constants = (first_x, far, far, gap_x, far, far, stride_z, delta_x, delta_y)
+    marks = mark_segments(index, total, constants, shape)
+    assert marks.shape == (n, v) and not marks[0].any()
+    assert marks[1].nonzero()[:, 0].tolist() == [(ix * 3 + 2) * 2 + 1 for ix in (1, 2, 3)]
+
+
 def test_backend_selection():
     assert Grid(GridConfig()).backend == "numba"  # auto on CPU
     assert Grid(GridConfig(backend="torch")).backend == "torch"

@@ -1,0 +1,137 @@
+"""World-model training loop: checkpoint round trip, kill-and-resume, NaN stop, collection, learning."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from mad.algos.world_model_trainer import (
+    CHECKPOINT,
+    WorldModelTrainConfig,
+    WorldModelTrainer,
+    load_world_model,
+)
+from mad.cli import main
+from mad.config import ConfigError, load_config
+from mad.models.reconstruction import score_world_model
+from mad.utils.checkpoint import load_checkpoint
+from mad.utils.metrics import read_metrics
+
+SHORT = ["env_steps=320", "eval_every=1000", "replay_ratio=4"]
+
+
+def _config(*overrides):
+    return load_config(WorldModelTrainConfig, "wm/tiny", [*SHORT, *overrides])
+
+
+def test_collected_replay_follows_the_entry_convention(tmp_path):
+    trainer = WorldModelTrainer(_config(), tmp_path / "run")
+    for _ in range(60):
+        trainer.collector.step()
+    replay = trainer.replay
+    filled = replay.count.clamp(max=replay.length)
+    first = replay.data["is_first"]
+    assert first[:, 0].all()  # the first entry of every env starts an episode
+    assert (replay.data["action"][first] == 0).all() and (replay.data["reward"][first] == 0).all()
+    assert int(filled.sum()) >= 4 * 61
+    # a termination (continuation 0) is always followed by an episode start
+    cont = replay.data["continuation"]
+    for env in range(replay.n_envs):
+        ends = (~cont[env, : int(filled[env]) - 1]).nonzero()[:, 0]
+        assert first[env, ends + 1].all()
+
+
+def test_checkpoint_round_trip_restores_identical_outputs(tmp_path):
+    trainer = WorldModelTrainer(_config(), tmp_path / "run")
+    trainer.train(progress=False)
+    model, cfg = load_world_model(tmp_path / "run" / CHECKPOINT)
+    assert cfg == trainer.cfg
+    batch = trainer.eval_batch
+    trainer.model.eval()
+    with torch.no_grad():
+        a, _ = trainer.model.observe(batch, sample=False)
+        b, _ = model.observe(batch, sample=False)
+        out_a, out_b = trainer.model.decode(a.feature), model.decode(b.feature)
+    assert all(torch.equal(out_a[k], out_b[k]) for k in out_a)
+    records = read_metrics(tmp_path / "run" / "metrics.jsonl")
+    assert any("loss/occupancy" in r for r in records) and any("eval/posterior/occupancy_f1" in r for r in records)
+    assert (tmp_path / "run" / "config.yaml").is_file()
+
+
+def test_kill_and_resume_continues_counters_and_optimiser(tmp_path):
+    run = tmp_path / "run"
+    first = WorldModelTrainer(_config(), run)
+    first.train(progress=False)
+    saved = load_checkpoint(run / CHECKPOINT)
+    assert saved["env_steps"] == first.env_steps == 320 and saved["updates"] == first.updates > 0
+    with pytest.raises(ValueError, match="already holds a run"):
+        WorldModelTrainer(_config(), run)
+    resumed = WorldModelTrainer(_config("env_steps=480"), run, resume=True)
+    assert resumed.env_steps == 320 and resumed.updates == first.updates
+    assert resumed.replay.size == first.replay.size + 4  # restored, plus the fresh episodes' first observations
+    state_a, state_b = first.optimizer.state_dict()["state"], resumed.optimizer.state_dict()["state"]
+    assert state_a.keys() == state_b.keys()
+    assert all(torch.equal(state_a[k]["exp_avg"], state_b[k]["exp_avg"]) for k in state_a)
+    resumed.train(progress=False)
+    assert resumed.env_steps == 480 and resumed.updates > first.updates
+    assert load_checkpoint(run / CHECKPOINT)["updates"] == resumed.updates
+
+
+def test_nan_loss_stops_with_a_clear_message_and_keeps_the_checkpoint(tmp_path):
+    run = tmp_path / "run"
+    trainer = WorldModelTrainer(_config(), run)
+    trainer.train(progress=False)
+    before = load_checkpoint(run / CHECKPOINT)
+    resumed = WorldModelTrainer(_config("env_steps=640"), run, resume=True)
+    original = resumed.model.loss
+
+    def poisoned(batch):
+        loss, metrics, posterior = original(batch)
+        return loss * float("nan"), metrics, posterior
+
+    resumed.model.loss = poisoned
+    with pytest.raises(FloatingPointError, match="non-finite world-model loss"):
+        resumed.train(progress=False)
+    after = load_checkpoint(run / CHECKPOINT)
+    assert after["updates"] == before["updates"]
+    assert all(torch.equal(after["model"][k], before["model"][k]) for k in before["model"])
+
+
+def test_config_errors():
+    with pytest.raises(ConfigError, match="grid_maps"):
+        load_config(WorldModelTrainConfig, "wm/tiny", ["env.grid_maps=false"])
+    with pytest.raises(ConfigError, match="behaviour"):
+        load_config(WorldModelTrainConfig, "wm/tiny", ["behaviour=teleport"])
+    with pytest.raises(ConfigError, match="sequence_length"):
+        load_config(WorldModelTrainConfig, "wm/tiny", ["sequence_length=5000"])
+
+
+def test_cli_train_eval_and_picture(tmp_path, capsys):
+    run = tmp_path / "run"
+    assert main(["train-wm", "--preset", "tiny", "--run-dir", str(run), *SHORT]) == 0
+    assert main(["eval-wm", str(run / CHECKPOINT), "--envs", "2", "--steps", "40"]) == 0
+    lines = [json.loads(line) for line in capsys.readouterr().out.splitlines() if line.startswith("{")]
+    scores = lines[-1]
+    assert {"posterior", "prior"} <= set(scores) and len(scores["prior"]) == 16
+    assert "baseline/all_free_occupancy_f1" in scores["posterior"]
+    assert main(["viz", "wm", str(run / CHECKPOINT), "--out", str(tmp_path / "wm.png"), "--curves", str(tmp_path / "c.png")]) == 0
+    assert (tmp_path / "c.png").stat().st_size > 10_000
+    assert (tmp_path / "wm.png").stat().st_size > 10_000
+    assert main(["eval-wm", str(tmp_path / "missing.pt")]) == 2
+
+
+def test_tiny_model_learns_the_maps(tmp_path):
+    """A short training on collected data: occupancy F1 (inside visible voxels) and visibility IoU beat the
+    trivial baselines (all-free occupancy, best constant map) and the untrained model by a clear margin."""
+    cfg = load_config(WorldModelTrainConfig, "wm/tiny")
+    trainer = WorldModelTrainer(cfg, tmp_path / "run")
+    before = score_world_model(trainer.model, trainer.eval_batch)["posterior"]
+    trainer.train(progress=False)
+    after = score_world_model(trainer.model, trainer.eval_batch)["posterior"]
+    assert after["occupancy_f1"] > after["baseline/all_free_occupancy_f1"] + 0.2
+    assert after["occupancy_f1"] > before["occupancy_f1"] + 0.2
+    assert after["visibility_iou"] > after["baseline/constant_visibility_iou"] + 0.1
+    assert after["visibility_iou"] > before["visibility_iou"] + 0.1
+    assert after["velocity_error"] < before["velocity_error"]

@@ -1,0 +1,58 @@
+"""Scripted policies: shapes, determinism per seed, wander noise statistics, CLI choice list in sync."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from mad import cli
+from mad.envs.navigation import NavigationConfig, NavigationEnv
+from mad.envs.policies import POLICIES, STRAIGHT_GAIN, WANDER_STD, make_policy
+
+
+def _env(n=64):
+    return NavigationEnv(NavigationConfig(n_envs=n, render_depth=False))
+
+
+def test_cli_lists_the_same_policies():
+    assert cli.POLICIES == POLICIES
+
+
+def test_unknown_policy():
+    with pytest.raises(ValueError, match="policy='teleport'"):
+        make_policy("teleport", _env(2))
+
+
+@pytest.mark.parametrize("name", POLICIES)
+def test_shapes_and_determinism(name):
+    env = _env(4)
+    obs = env.reset()
+    a = torch.stack([make_policy(name, env, seed=3)(obs) for _ in range(1)])
+    b = torch.stack([make_policy(name, env, seed=3)(obs) for _ in range(1)])
+    assert a.shape == (1, 4, 3) and torch.equal(a, b)
+
+
+def test_straight_tracks_the_target_velocity():
+    env = _env(4)
+    obs = env.reset()
+    p = obs["proprioception"]
+    expected = STRAIGHT_GAIN * (p[:, 0:3] - p[:, 3:6])
+    expected[:, 2] += env.cfg.dynamics.gravity
+    assert torch.allclose(make_policy("straight", env)(obs), expected)
+
+
+def test_wander_noise_is_smooth_with_the_documented_spread():
+    env = _env(2000)
+    obs = env.reset()
+    straight, wander = make_policy("straight", env), make_policy("wander", env, seed=1)
+    noise = []
+    for _ in range(60):  # stationary from the start: the OU process starts at 0 and mixes within ~0.5 s
+        noise.append(wander(obs) - straight(obs))
+    noise = torch.stack(noise)  # [T, n, 3]
+    late = noise[30:]
+    assert abs(late.std().item() - WANDER_STD) < 0.15 * WANDER_STD
+    step_change = (noise[1:] - noise[:-1]).std().item()
+    assert step_change < 0.5 * WANDER_STD  # correlated in time, not white
+    assert math.isfinite(noise.abs().max().item())
