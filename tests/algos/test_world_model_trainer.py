@@ -116,7 +116,12 @@ def test_cli_train_eval_and_picture(tmp_path, capsys):
     scores = lines[-1]
     assert {"posterior", "prior"} <= set(scores) and len(scores["prior"]) == 16
     assert "baseline/all_free_occupancy_f1" in scores["posterior"]
-    assert main(["viz", "wm", str(run / CHECKPOINT), "--out", str(tmp_path / "wm.png"), "--curves", str(tmp_path / "c.png")]) == 0
+    assert (
+        main(
+            ["viz", "wm", str(run / CHECKPOINT), "--out", str(tmp_path / "wm.png"), "--curves", str(tmp_path / "c.png")]
+        )
+        == 0
+    )
     assert (tmp_path / "c.png").stat().st_size > 10_000
     assert (tmp_path / "wm.png").stat().st_size > 10_000
     assert main(["eval-wm", str(tmp_path / "missing.pt")]) == 2
