@@ -58,6 +58,7 @@ class WorldModelConfig:
     kl_representation: float = 0.1
     free_bits: float = 1.0
     recon_scale: float = 1.0
+    occupancy_positive_weight: float = 1.0  # BCE weight of occupied (visible) voxels; 1 = paper eq. (10)
     lr: float = 1e-4
     eps: float = 1e-8
     grad_clip: float = 1000.0
@@ -72,7 +73,7 @@ class WorldModelConfig:
         check_range("model.cnn_stages", self.cnn_stages, 1, 6)
         check_range("model.unimix", self.unimix, 0.0, 1.0)
         check_range("model.reward_bins", self.reward_bins, 2, 4096)
-        for name in ("kl_dynamics", "kl_representation", "free_bits", "recon_scale"):
+        for name in ("kl_dynamics", "kl_representation", "free_bits", "recon_scale", "occupancy_positive_weight"):
             check_range(f"model.{name}", getattr(self, name), 0.0, 1e3)
         check_range("model.lr", self.lr, 1e-8, 1.0)
         check_range("model.eps", self.eps, 0.0, 1.0)
@@ -189,8 +190,9 @@ class WorldModel(nn.Module):
         terms: dict[str, Tensor] = {}
         if "occupancy" in out:
             visible = batch["visibility"].to(dtype)
+            weight = torch.tensor(cfg.occupancy_positive_weight, device=visible.device, dtype=dtype)
             occupancy_bce = F.binary_cross_entropy_with_logits(
-                out["occupancy"], batch["occupancy"].to(dtype), reduction="none"
+                out["occupancy"], batch["occupancy"].to(dtype), reduction="none", pos_weight=weight
             )
             terms["occupancy"] = (occupancy_bce * visible).sum(-1)  # only voxels seen so far (eq. 10)
             terms["visibility"] = F.binary_cross_entropy_with_logits(out["visibility"], visible, reduction="none").sum(

@@ -181,3 +181,17 @@ def test_episode_start_resets_the_state():
     second, _ = model.observe(changed, sample=False)
     assert torch.allclose(first.deter[:, 3:], second.deter[:, 3:])
     assert not torch.allclose(first.deter[:, :3], second.deter[:, :3])
+
+
+def test_occupancy_positive_weight_scales_only_occupied_voxels():
+    batch = _batch()
+    terms = {}
+    for weight in (1.0, 3.0):
+        for occupied in (True, False):
+            model = WorldModel(dataclasses.replace(TINY, occupancy_positive_weight=weight), SPACES)
+            model.occupancy_head = _FixedLogits(torch.zeros(2, 5, 120))
+            filled = {**batch, "occupancy": torch.full_like(batch["occupancy"], occupied)}
+            torch.manual_seed(0)
+            terms[weight, occupied] = model.loss(filled)[1]["loss/occupancy"]
+    assert torch.allclose(terms[3.0, True], 3 * terms[1.0, True])
+    assert torch.allclose(terms[3.0, False], terms[1.0, False])

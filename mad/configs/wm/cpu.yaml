@@ -14,13 +14,14 @@ model:
   embed: 256
   sensory_embed: 64
   depth_decoder: detached
-  lr: 0.0004
+  lr: 0.001
+  occupancy_positive_weight: 3.0
 replay:
   capacity: 200000
 env_steps: 1000000
 prefill: 5000
-batch_size: 16
-sequence_length: 32
+batch_size: 24
+sequence_length: 24
 replay_ratio: 4.0
 eval_every: 20000
 eval_envs: 8
