@@ -182,21 +182,15 @@ def _add_eval_wm(commands) -> None:
 
 
 def _cmd_eval_wm(args: argparse.Namespace) -> int:
-    import dataclasses
     from pathlib import Path
 
-    from mad.algos.world_model_trainer import evaluation_set, load_world_model
+    from mad.algos.world_model_trainer import held_out_set, load_world_model
     from mad.models.reconstruction import score_world_model
 
     model, cfg = load_world_model(args.checkpoint)
-    env = (
-        cfg.env
-        if args.scene is None
-        else dataclasses.replace(cfg.env, scene=dataclasses.replace(cfg.env.scene, kind=args.scene))
-    )
-    cfg = dataclasses.replace(cfg, env=env, eval_envs=args.envs, eval_steps=args.steps, seed=cfg.seed + 1000)
-    scores = score_world_model(model, evaluation_set(cfg), cfg.context, cfg.horizon)
-    text = json.dumps({"checkpoint": args.checkpoint, "scene": env.scene.kind, **scores})
+    windows = held_out_set(cfg, args.envs, args.steps, args.scene)
+    scores = score_world_model(model, windows, cfg.context, cfg.horizon)
+    text = json.dumps({"checkpoint": args.checkpoint, "scene": args.scene or cfg.env.scene.kind, **scores})
     print(text)
     if args.out:
         Path(args.out).write_text(text + "\n")
@@ -273,15 +267,12 @@ def _add_viz_wm(commands) -> None:
 
 
 def _cmd_viz_wm(args: argparse.Namespace) -> int:
-    import dataclasses
-
-    from mad.algos.world_model_trainer import evaluation_set, load_world_model
+    from mad.algos.world_model_trainer import held_out_set, load_world_model
     from mad.eval.world_model_viz import imagination_figure
     from mad.sim.gridmap import Grid
 
     model, cfg = load_world_model(args.checkpoint)
-    cfg = dataclasses.replace(cfg, eval_envs=2, eval_steps=120, seed=cfg.seed + 1000)
-    windows = evaluation_set(cfg)
+    windows = held_out_set(cfg, envs=2, steps=120)
     count = windows["depth"].shape[0]
     if not 0 <= args.window < count:
         raise ValueError(f"--window={args.window} is out of range; allowed [0, {count - 1}]")

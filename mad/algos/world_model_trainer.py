@@ -115,6 +115,17 @@ def evaluation_set(cfg: WorldModelTrainConfig) -> dict[str, torch.Tensor]:
     return replay.windows(length, stride=length // 2)
 
 
+def held_out_set(
+    cfg: WorldModelTrainConfig, envs: int, steps: int, scene: str | None = None
+) -> dict[str, torch.Tensor]:
+    """Windows for scoring a trained model after the fact: like :func:`evaluation_set` but from episodes the run
+    never saw during training (seed ``seed + 2000``), ``envs`` x ``steps``, optionally in another scene kind."""
+    env = (
+        cfg.env if scene is None else dataclasses.replace(cfg.env, scene=dataclasses.replace(cfg.env.scene, kind=scene))
+    )
+    return evaluation_set(dataclasses.replace(cfg, env=env, eval_envs=envs, eval_steps=steps, seed=cfg.seed + 1000))
+
+
 class WorldModelTrainer:
     def __init__(self, cfg: WorldModelTrainConfig, run_dir: str | Path, resume: bool = False):
         self.cfg, self.run_dir = cfg, Path(run_dir)

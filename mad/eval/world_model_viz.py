@@ -118,20 +118,11 @@ def training_curves_figure(records: list[dict], out_png: str | Path, dpi: int = 
     fig, (left, right) = plt.subplots(1, 2, figsize=(11, 4))
     for key, color in (("occupancy_f1", "#6a2c9e"), ("visibility_iou", "#2e8b57")):
         left.plot(steps, [r[f"eval/posterior/{key}"] for r in evals], color=color, label=f"posterior {key}")
-    left.plot(
-        steps,
-        [r["eval/posterior/baseline/constant_visibility_iou"] for r in evals],
-        ":",
-        color="#2e8b57",
-        label="best constant map, visibility IoU",
-    )
-    left.plot(
-        steps,
-        [r["eval/posterior/baseline/constant_occupancy_f1"] for r in evals],
-        ":",
-        color="#6a2c9e",
-        label="best constant map, occupancy F1",
-    )
+    for key, color, label in (
+        ("constant_visibility_iou", "#2e8b57", "best constant map, visibility IoU"),
+        ("constant_occupancy_f1", "#6a2c9e", "best constant map, occupancy F1"),
+    ):
+        left.plot(steps, [r[f"eval/posterior/baseline/{key}"] for r in evals], ":", color=color, label=label)
     left.set_xlabel("env steps")
     left.set_ylim(0, 1)
     left.set_title("held-out reconstruction during training")
