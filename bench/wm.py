@@ -1,12 +1,13 @@
 """World-model update throughput: sequence entries (B x T) per second of forward + backward + optimiser step.
 
-    python bench/wm.py --preset cpu paper [--batch 16 --length 64] [--repeats 5] [--compile]
+    python bench/wm.py --preset cpu paper [--batch 16 --length 64] [--repeats 5] [--compile] [key=value ...]
 
-Prints one JSON line per preset: parameter counts, the median update time and entries/s, and where the time goes
-(encoders, the sequential RSSM filter, heads + loss, backward, optimiser step; each timed on its own, forward
-parts under no_grad). Inputs are random tensors of the right shapes (throughput does not depend on their values).
-For scale: DiffAero's DreamerV3 at its default size takes about 9.7 s per iteration on this machine kind (one
-1024 x 64 model update plus a 1024 x 16 imagination update).
+Prints one JSON line per preset: parameter counts, the grid head's kind and forward MFLOPs per entry (FLOP
+counter; for accuracy-per-FLOP comparisons run with ``model.grid_head=dense`` or ``conv``), the median update time
+and entries/s, and where the time goes (encoders, the sequential RSSM filter, heads + loss, backward, optimiser
+step; each timed on its own, forward parts under no_grad). Inputs are random tensors of the right shapes
+(throughput does not depend on their values). For scale: DiffAero's DreamerV3 at its default size takes about
+9.7 s per iteration on this machine kind (one 1024 x 64 model update plus a 1024 x 16 imagination update).
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ import statistics
 import time
 
 import torch
+from torch.utils.flop_counter import FlopCounterMode
 
 from mad.algos.world_model_trainer import WorldModelTrainConfig
 from mad.config import load_config
@@ -50,7 +52,7 @@ def timed(call, repeats: int) -> float:
 
 
 def bench(preset: str, args: argparse.Namespace) -> dict:
-    cfg = load_config(WorldModelTrainConfig, f"wm/{preset}", [f"env.device={args.device}"])
+    cfg = load_config(WorldModelTrainConfig, f"wm/{preset}", [f"env.device={args.device}", *args.overrides])
     batch_size = args.batch or cfg.batch_size
     length = args.length or cfg.sequence_length
     spaces = Spaces()
@@ -67,6 +69,9 @@ def bench(preset: str, args: argparse.Namespace) -> dict:
         optimizer.step()
 
     total = timed(update, args.repeats)
+    with torch.no_grad(), FlopCounterMode(display=False) as counter:
+        model.grid_head(torch.zeros(1, model.rssm.feature_size, device=args.device))
+    grid_head_mflops = counter.get_total_flops() / 1e6 if model.grid_head is not None else 0.0
     with torch.no_grad():
         embed = model.encode(batch["depth"], batch["proprioception"])
         encode_s = timed(lambda: model.encode(batch["depth"], batch["proprioception"]), args.repeats)
@@ -84,6 +89,8 @@ def bench(preset: str, args: argparse.Namespace) -> dict:
         "batch": batch_size,
         "length": length,
         "parameters": model.parameter_counts(),
+        "grid_head": cfg.model.grid_head,
+        "grid_head_mflops_per_entry": round(grid_head_mflops, 3),
         "update_s": round(total, 4),
         "entries_per_s": round(batch_size * length / total, 1),
         "split_s": {
@@ -104,6 +111,9 @@ if __name__ == "__main__":
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--compile", action="store_true", help="torch.compile the loss (forward) function")
+    parser.add_argument(
+        "overrides", nargs="*", metavar="key=value", help="config overrides, e.g. model.grid_head=dense"
+    )
     args = parser.parse_args()
     for preset in args.preset:
         print(json.dumps(bench(preset, args)), flush=True)

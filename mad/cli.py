@@ -37,6 +37,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_rollout(commands)
     _add_train_wm(commands)
     _add_eval_wm(commands)
+    _add_train(commands)
+    _add_eval(commands)
+    _add_plot(commands)
     viz = commands.add_parser("viz", help="figures of saved results", description="Figures of saved results.")
     viz_commands = viz.add_subparsers(dest="viz_command", required=True, metavar="WHAT")
     _add_viz_rollout(viz_commands)
@@ -139,29 +142,140 @@ def _add_train_wm(commands) -> None:
         "replay.pt to --run-dir. Trailing key=value pairs override WorldModelTrainConfig fields, e.g. "
         "model.target=depth env.scene.kind=forest time_limit_minutes=60.",
     )
+    _add_run_arguments(p)
+    p.set_defaults(func=_cmd_train_wm)
+
+
+def _add_run_arguments(p) -> None:
+    """The arguments every training command takes."""
     p.add_argument("--preset", choices=WM_PRESETS, default="cpu", help="size preset (default: %(default)s)")
     p.add_argument("--run-dir", required=True, metavar="DIR", help="output folder")
     p.add_argument("--seed", type=int, help="seed (default: the preset's)")
     p.add_argument("--resume", action="store_true", help="continue the run in --run-dir from its checkpoint")
     p.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides")
-    p.set_defaults(func=_cmd_train_wm)
 
 
 def _cmd_train_wm(args: argparse.Namespace) -> int:
+    from mad.algos.world_model_trainer import WorldModelTrainConfig, WorldModelTrainer
+
+    return _run_trainer(WorldModelTrainConfig, WorldModelTrainer, "wm", args)
+
+
+def _run_trainer(config_class, trainer_class, presets: str, args: argparse.Namespace) -> int:
+    """Build the run config (preset + overrides, or the saved config on --resume), train, print JSON lines."""
     from pathlib import Path
 
-    from mad.algos.world_model_trainer import CONFIG, WorldModelTrainConfig, WorldModelTrainer
+    from mad.algos.run import CONFIG
     from mad.config import load_config
 
     overrides = list(args.overrides) + ([f"seed={args.seed}"] if args.seed is not None else [])
     if args.resume:  # the saved config is the run's; overrides may only extend it (e.g. env_steps)
-        cfg = load_config(WorldModelTrainConfig, Path(args.run_dir) / CONFIG, overrides)
+        cfg = load_config(config_class, Path(args.run_dir) / CONFIG, overrides)
     else:
-        cfg = load_config(WorldModelTrainConfig, f"wm/{args.preset}", overrides)
-    trainer = WorldModelTrainer(cfg, args.run_dir, resume=args.resume)
-    print(json.dumps({"run_dir": args.run_dir, "parameters": trainer.model.parameter_counts()}))
+        cfg = load_config(config_class, f"{presets}/{args.preset}", overrides)
+    trainer = trainer_class(cfg, args.run_dir, resume=args.resume)
+    print(json.dumps({"run_dir": args.run_dir, "parameters": trainer.parameter_counts()}))
     evaluation = trainer.train()
     print(json.dumps({"env_steps": trainer.env_steps, "updates": trainer.updates, **evaluation}))
+    return 0
+
+
+# ---------------------------------------------------------------------------------------------- agents
+ALGORITHMS = (
+    "mad-dreamer",
+    "dreamer",
+    "ppo",
+    "shac",
+    "mad-ppo",
+    "mad-shac",
+)  # mirrors mad.algos.registry.ALGORITHMS (torch-free --help)
+
+
+def _add_train(commands) -> None:
+    p = commands.add_parser(
+        "train",
+        help="train an agent (the main job)",
+        description="Train a navigation agent online in the simulator: mad-dreamer (imagination actor-critic on "
+        "the MAD world model), dreamer (the same agent reconstructing depth, the DreamerV3 baseline), ppo (depth "
+        "CNN actor, privileged critic), shac (the same actor trained through the differentiable simulator), or "
+        "mad-ppo / mad-shac (their actor reads MAD's features, MAD trained alongside or loaded with "
+        "mad.checkpoint=PATH). "
+        "Writes config.yaml, metrics.jsonl, tensorboard/, checkpoint.pt (and replay.pt for the world-model agents) "
+        "to --run-dir. Trailing key=value pairs override the config, e.g. env.scene.kind=forest "
+        "time_limit_minutes=30 agent.actor_lr=1e-4.",
+    )
+    p.add_argument("--algo", choices=ALGORITHMS, default="mad-dreamer", help="learner (default: %(default)s)")
+    _add_run_arguments(p)
+    p.set_defaults(func=_cmd_train)
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    from mad.algos.registry import ALGORITHMS as REGISTRY
+
+    algorithm = REGISTRY[args.algo]
+    return _run_trainer(algorithm.config, algorithm.trainer, algorithm.presets, args)
+
+
+def _add_eval(commands) -> None:
+    p = commands.add_parser(
+        "eval",
+        help="score an agent checkpoint on navigation episodes",
+        description="Fly --episodes episodes (one per env, mean actions) with the agent of CHECKPOINT and print "
+        "JSON: success / collision / time-out / out-of-arena rates, mean and peak speed, path length, completion "
+        "time. With --plot, also fly 4 episodes and draw their trajectories.",
+    )
+    p.add_argument("checkpoint", metavar="CHECKPOINT")
+    p.add_argument("--scene", choices=SCENES, help="scene kind (default: the run's)")
+    p.add_argument("--sparsity", type=float, help="forest: area per tree in m^2 (default: the run's)")
+    p.add_argument("--max-speed", type=float, help="desired max speed in m/s for every episode (default: the run's)")
+    p.add_argument("--episodes", type=int, default=64, help="episodes (default: %(default)s)")
+    p.add_argument("--seed", type=int, default=12345, help="scene seed (default: %(default)s, unseen in training)")
+    p.add_argument("--out", metavar="FILE.json", help="also write the JSON here")
+    p.add_argument("--plot", metavar="FILE.png", help="trajectory figure of 4 episodes")
+    p.set_defaults(func=_cmd_eval)
+
+
+def eval_env_config(cfg, args: argparse.Namespace):
+    """The run's env config with the scene, sparsity, speed and seed asked for (no grid maps: agents act on depth
+    and proprioception; no gradients through the simulator)."""
+    import dataclasses
+
+    scene = cfg.env.scene
+    if args.scene is not None:
+        scene = dataclasses.replace(scene, kind=args.scene)
+    if args.sparsity is not None:
+        scene = dataclasses.replace(scene, sparsity=args.sparsity)
+    max_speed = cfg.env.max_speed if args.max_speed is None else (args.max_speed, args.max_speed)
+    return dataclasses.replace(
+        cfg.env, scene=scene, max_speed=max_speed, seed=args.seed, grid_maps=False, differentiable=False
+    )
+
+
+def _cmd_eval(args: argparse.Namespace) -> int:
+    import dataclasses
+    from pathlib import Path
+
+    from mad.algos.checkpoints import load_agent
+    from mad.eval.agent_eval import evaluate_policy
+
+    policy, cfg = load_agent(args.checkpoint)
+    env_cfg = eval_env_config(cfg, args)
+    scores = evaluate_policy(env_cfg, policy, args.episodes)
+    summary = {"checkpoint": args.checkpoint, "scene": env_cfg.scene.kind, "seed": args.seed, **scores}
+    if env_cfg.scene.kind == "forest":
+        summary["sparsity"] = env_cfg.scene.sparsity
+    summary["max_speed"] = list(env_cfg.max_speed)
+    text = json.dumps(summary)
+    print(text)
+    if args.out:
+        Path(args.out).write_text(text + "\n")
+    if args.plot:
+        from mad.eval.plots import plot_rollout
+        from mad.eval.rollout import collect_rollout
+
+        steps = max(1, round(env_cfg.episode_time / env_cfg.dynamics.dt))
+        data = collect_rollout(dataclasses.replace(env_cfg, n_envs=4), steps, policy, label="agent")
+        plot_rollout(data, args.plot)
     return 0
 
 
@@ -184,16 +298,45 @@ def _add_eval_wm(commands) -> None:
 def _cmd_eval_wm(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from mad.algos.world_model_trainer import held_out_set, load_world_model
+    from mad.algos.checkpoints import load_world_model
+    from mad.algos.world_model_trainer import held_out_set
     from mad.models.reconstruction import score_world_model
 
     model, cfg = load_world_model(args.checkpoint)
-    windows = held_out_set(cfg, args.envs, args.steps, args.scene)
-    scores = score_world_model(model, windows, cfg.context, cfg.horizon)
+    sequences = held_out_set(cfg, args.envs, args.steps, args.scene)
+    scores = score_world_model(model, sequences, cfg.context, cfg.horizon)
     text = json.dumps({"checkpoint": args.checkpoint, "scene": args.scene or cfg.env.scene.kind, **scores})
     print(text)
     if args.out:
         Path(args.out).write_text(text + "\n")
+    return 0
+
+
+def _add_plot(commands) -> None:
+    p = commands.add_parser(
+        "plot",
+        help="learning curves of training runs (mean and std over seeds)",
+        description="Draw learning curves from the metrics.jsonl of each RUN_DIR (paper Fig. 8 style). Runs named "
+        "NAME-seedN / NAME-sN / NAME_N are seeds of group NAME: one line (mean) and band (std) per group.",
+    )
+    p.add_argument("run_dirs", nargs="+", metavar="RUN_DIR")
+    p.add_argument("--out", required=True, metavar="FILE.png")
+    p.add_argument(
+        "--metric",
+        action="append",
+        help="metric to draw, repeatable (default: episode/success and episode/return)",
+    )
+    p.add_argument("--x", choices=("steps", "minutes"), default="steps", help="x axis (default: %(default)s)")
+    p.add_argument("--smooth", type=int, default=5, help="moving-mean window in records (default: %(default)s)")
+    p.set_defaults(func=_cmd_plot)
+
+
+def _cmd_plot(args: argparse.Namespace) -> int:
+    from mad.eval.curves import learning_curves_figure
+
+    metrics = args.metric or ["episode/success", "episode/return"]
+    path = learning_curves_figure(args.run_dirs, args.out, metrics, args.x, args.smooth)
+    print(json.dumps({"figure": str(path), "runs": args.run_dirs, "metrics": metrics}))
     return 0
 
 
@@ -267,12 +410,14 @@ def _add_viz_wm(commands) -> None:
 
 
 def _cmd_viz_wm(args: argparse.Namespace) -> int:
-    from mad.algos.world_model_trainer import held_out_set, load_world_model
+    from mad.algos.checkpoints import load_world_model
+    from mad.algos.world_model_trainer import held_out_set
     from mad.eval.world_model_viz import imagination_figure
+    from mad.models.reconstruction import episode_windows
     from mad.sim.gridmap import Grid
 
     model, cfg = load_world_model(args.checkpoint)
-    windows = held_out_set(cfg, envs=2, steps=120)
+    windows = episode_windows(held_out_set(cfg, envs=4, steps=150), cfg.context + args.columns)
     count = windows["depth"].shape[0]
     if not 0 <= args.window < count:
         raise ValueError(f"--window={args.window} is out of range; allowed [0, {count - 1}]")

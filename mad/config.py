@@ -154,21 +154,45 @@ def apply_overrides(cfg: T, overrides: typing.Sequence[str]) -> T:
 
 
 def load_config(cls: type[T], preset: str | Path | None = None, overrides: typing.Sequence[str] = ()) -> T:
-    """Defaults of ``cls``, then a YAML preset (a path or a name in ``mad/configs``), then overrides."""
+    """Defaults of ``cls``, then a YAML preset (a path or a name in ``mad/configs``), then overrides. A preset may
+    start from another with a top-level ``extends: NAME`` (resolved first, then overlaid by the rest)."""
     cfg = cls()
     if preset is not None:
-        path = Path(preset)
-        if not path.suffix:
-            path = PRESET_DIR / f"{preset}.yaml"
-        if not path.is_file():
-            available = ", ".join(
-                sorted(str(p.relative_to(PRESET_DIR).with_suffix("")) for p in PRESET_DIR.rglob("*.yaml"))
-            )
-            raise ConfigError(f"preset {str(preset)!r} not found; available presets: {available}")
-        data = yaml.safe_load(path.read_text()) or {}
-        merged = _merge(to_dict(cfg), data, str(path))
-        cfg = from_dict(cls, merged)
+        data, source = _preset_data(preset)
+        cfg = from_dict(cls, _merge(to_dict(cfg), data, source))
     return apply_overrides(cfg, overrides)
+
+
+def _preset_path(preset: str | Path) -> Path:
+    path = Path(preset)
+    if not path.suffix:
+        path = PRESET_DIR / f"{preset}.yaml"
+    if not path.is_file():
+        available = ", ".join(
+            sorted(str(p.relative_to(PRESET_DIR).with_suffix("")) for p in PRESET_DIR.rglob("*.yaml"))
+        )
+        raise ConfigError(f"preset {str(preset)!r} not found; available presets: {available}")
+    return path
+
+
+def _preset_data(preset: str | Path, seen: tuple[str, ...] = ()) -> tuple[dict[str, Any], str]:
+    """A preset's keys with its ``extends`` chain applied (nested dicts merged), and its file name."""
+    path = _preset_path(preset)
+    if str(path) in seen:
+        raise ConfigError(f"preset {str(preset)!r} extends itself (through {' -> '.join(seen)})")
+    data = yaml.safe_load(path.read_text()) or {}
+    parent = data.pop("extends", None)
+    if parent is None:
+        return data, str(path)
+    base, _ = _preset_data(parent, (*seen, str(path)))
+    return _overlay(base, data), str(path)
+
+
+def _overlay(base: dict[str, Any], update: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for key, value in update.items():
+        out[key] = _overlay(out[key], value) if isinstance(value, dict) and isinstance(out.get(key), dict) else value
+    return out
 
 
 def _merge(base: dict[str, Any], update: dict[str, Any], source: str) -> dict[str, Any]:

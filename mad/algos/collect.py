@@ -13,6 +13,7 @@ import torch
 from torch import Tensor
 
 from mad.algos.replay import Replay
+from mad.algos.run import EpisodeStats
 from mad.envs.navigation import NavigationEnv
 
 ENTRY_KEYS = ("depth", "proprioception", "occupancy", "visibility")
@@ -24,32 +25,36 @@ def normalise_action(env: NavigationEnv, action: Tensor) -> Tensor:
     return (2.0 * (action - low) / (high - low) - 1.0).clamp(-1.0, 1.0)
 
 
+def hover_action(env: NavigationEnv) -> list[float]:
+    """The normalised action that compensates gravity (zero horizontal thrust): the actors' initial mean."""
+    gravity = torch.tensor([[0.0, 0.0, env.cfg.dynamics.gravity]], device=env.device)
+    return normalise_action(env, gravity.expand(env.n_envs, 3))[0].tolist()
+
+
 def denormalise_action(env: NavigationEnv, action: Tensor) -> Tensor:
     low, high = env.action_low, env.action_high
     return low + (action.clamp(-1.0, 1.0) + 1.0) * 0.5 * (high - low)
 
 
-class Collector:
-    """Runs ``policy`` (obs -> action in m/s^2) in ``env`` and appends every transition to ``replay``.
+class ReplayWriter:
+    """Appends an env's transitions to ``replay`` in the entry convention (module doc): :meth:`start` after a
+    reset, :meth:`record` after every ``env.step``. ``is_first`` [n_envs] marks the envs whose current observation
+    starts an episode (what a recurrent policy needs to reset its state)."""
 
-    ``stats`` accumulates the finished episodes' records (success, collision, return, speeds) until read with
-    :meth:`pop_stats`."""
+    def __init__(self, env: NavigationEnv, replay: Replay):
+        self.env, self.replay = env, replay
+        self.is_first = torch.ones(env.n_envs, dtype=torch.bool, device=env.device)
 
-    def __init__(self, env: NavigationEnv, replay: Replay, policy: Callable[[dict[str, Tensor]], Tensor]):
-        self.env, self.replay, self.policy = env, replay, policy
-        self.obs = env.reset()
-        self._episodes: list[dict[str, Tensor]] = []
-        self._add_first(torch.arange(env.n_envs, device=env.device), self.obs)
-
-    def _observation(self, obs: dict[str, Tensor], ids: Tensor | None = None) -> dict[str, Tensor]:
-        return {key: (obs[key] if ids is None else obs[key][ids]) for key in ENTRY_KEYS if key in obs}
+    def start(self, obs: dict[str, Tensor]) -> None:
+        self.is_first = torch.ones_like(self.is_first)
+        self._add_first(torch.arange(self.env.n_envs, device=self.env.device), obs)
 
     def _add_first(self, ids: Tensor, obs: dict[str, Tensor]) -> None:
         k = ids.numel()
         device = self.env.device
         self.replay.add(
             {
-                **self._observation(obs, ids),
+                **_entry_observation(obs, ids),
                 "action": torch.zeros(k, 3, device=device),
                 "reward": torch.zeros(k, device=device),
                 "continuation": torch.ones(k, dtype=torch.bool, device=device),
@@ -59,33 +64,51 @@ class Collector:
         )
 
     @torch.no_grad()
-    def step(self) -> None:
-        """One vector step of the env (``n_envs`` env steps)."""
-        env = self.env
-        action = self.policy(self.obs)
-        obs, reward, terminated, _truncated, info = env.step(action)
-        n = env.n_envs
+    def record(self, action: Tensor, obs: dict[str, Tensor], reward: Tensor, terminated: Tensor, info: dict) -> None:
+        """One ``env.step(action)`` (m/s^2) that returned ``obs, reward, terminated, _, info``."""
+        env, n = self.env, self.env.n_envs
         self.replay.add(
             {
-                **self._observation(info["final_observation"]),
-                "action": normalise_action(env, action),
-                "reward": reward,
+                **_entry_observation(info["final_observation"]),
+                "action": normalise_action(env, action.detach()),
+                "reward": reward.detach(),
                 "continuation": ~terminated,
                 "is_first": torch.zeros(n, dtype=torch.bool, device=env.device),
             }
         )
+        self.is_first = torch.zeros_like(self.is_first)
         if "episode" in info:
-            self._episodes.append(info["episode"])
             self._add_first(info["episode"]["env_ids"], obs)
+            self.is_first[info["episode"]["env_ids"]] = True
+
+
+def _entry_observation(obs: dict[str, Tensor], ids: Tensor | None = None) -> dict[str, Tensor]:
+    return {key: (obs[key] if ids is None else obs[key][ids]).detach() for key in ENTRY_KEYS if key in obs}
+
+
+class Collector:
+    """Runs ``policy`` (obs -> action in m/s^2) in ``env`` and appends every transition to ``replay``.
+
+    The policy sees the env's observation plus ``is_first`` [n_envs] bool (true where the observation starts an
+    episode), so recurrent policies know where to reset their state. Finished episodes' records (success,
+    collision, return, speeds) accumulate until read with :meth:`pop_stats`."""
+
+    def __init__(self, env: NavigationEnv, replay: Replay, policy: Callable[[dict[str, Tensor]], Tensor]):
+        self.env, self.policy = env, policy
+        self.writer = ReplayWriter(env, replay)
+        self.obs = env.reset()
+        self.writer.start(self.obs)
+        self._episodes = EpisodeStats()
+
+    @torch.no_grad()
+    def step(self) -> None:
+        """One vector step of the env (``n_envs`` env steps)."""
+        action = self.policy({**self.obs, "is_first": self.writer.is_first})
+        obs, reward, terminated, _truncated, info = self.env.step(action)
+        self.writer.record(action, obs, reward, terminated, info)
+        self._episodes.add(info)
         self.obs = obs
 
     def pop_stats(self) -> dict[str, float]:
         """Means over the episodes finished since the last call (empty if none)."""
-        if not self._episodes:
-            return {}
-        keys = ("return", "success", "collision", "time_out", "out_of_arena", "mean_speed", "peak_speed", "length")
-        merged = {key: torch.cat([e[key].float() for e in self._episodes]) for key in keys}
-        self._episodes = []
-        out = {f"episode/{key}": float(value.mean()) for key, value in merged.items()}
-        out["episode/count"] = float(merged["return"].numel())
-        return out
+        return self._episodes.pop()

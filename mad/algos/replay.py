@@ -116,6 +116,18 @@ class Replay:
             raise ValueError(f"no window of {length} entries lies inside one episode")
         return {key: value[inside] for key, value in out.items()}
 
+    def sequences(self) -> dict[str, Tensor]:
+        """Every env's stored entries in order, cut to the shortest env's count: [n_envs, L, ...]. For held-out
+        sets that are filtered from their start; the replay must not have wrapped (the oldest entry would start
+        mid-episode)."""
+        if bool((self.count > self.length).any()):
+            raise ValueError(f"the replay has wrapped (over {self.length} entries per env): oldest entries are lost")
+        length = int(self.count.min())
+        if length == 0:
+            raise ValueError("the replay is empty")
+        envs = torch.arange(self.n_envs, device=self.device)
+        return self._gather(envs, torch.zeros_like(envs), length)
+
     def _gather(self, pick: Tensor, offset: Tensor, length: int) -> dict[str, Tensor]:
         filled = self.count.clamp(max=self.length)
         oldest = (self.position[pick] - filled[pick]) % self.length

@@ -15,23 +15,21 @@ import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import ClassVar
 
 import torch
 from tqdm import tqdm
 
 from mad.algos.collect import Collector
 from mad.algos.replay import Replay, ReplayConfig
-from mad.config import ConfigError, check_choice, check_range, from_dict, save_config, to_dict
+from mad.algos.run import CHECKPOINT, REPLAY, prepare_run_dir, progress_postfix
+from mad.config import ConfigError, check_choice, check_range, to_dict
 from mad.envs.navigation import NavigationConfig, NavigationEnv
-from mad.envs.policies import POLICIES, make_policy
+from mad.envs.policies import POLICIES, Policy, make_policy
 from mad.models.reconstruction import score_world_model
 from mad.models.world_model import Spaces, WorldModel, WorldModelConfig
 from mad.utils.checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
 from mad.utils.metrics import MetricLogger
-
-CHECKPOINT = "checkpoint.pt"
-REPLAY = "replay.pt"
-CONFIG = "config.yaml"
 
 
 @dataclass
@@ -57,8 +55,10 @@ class WorldModelTrainConfig:
     save_replay: bool = True  # write the replay beside checkpoints (resume without losing data)
     tensorboard: bool = True
 
+    BEHAVIOURS: ClassVar[tuple[str, ...]] = POLICIES
+
     def __post_init__(self) -> None:
-        check_choice("behaviour", self.behaviour, POLICIES)
+        check_choice("behaviour", self.behaviour, self.BEHAVIOURS)
         check_range("seed", self.seed, 0, 2**62)
         check_range("env_steps", self.env_steps, 1, 1e12)
         check_range("prefill", self.prefill, 0, 1e12)
@@ -85,14 +85,13 @@ class WorldModelTrainConfig:
 def spaces_of(env: NavigationEnv) -> Spaces:
     """The observation and action sizes a world model for ``env`` is built for."""
     camera = env.cfg.camera
-    x, y, z = env.cfg.grid.shape
     return Spaces(
         height=camera.height,
         width=camera.width,
         max_range=float(camera.max_range),
         sensory=env.observation_shapes["proprioception"][0],
         actions=3,
-        n_voxels=x * y * z,
+        grid_shape=env.cfg.grid.shape,
     )
 
 
@@ -103,22 +102,23 @@ def build_replay(capacity: int, env: NavigationEnv, spaces: Spaces) -> Replay:
 
 
 def evaluation_set(cfg: WorldModelTrainConfig) -> dict[str, torch.Tensor]:
-    """Held-out windows: ``eval_envs`` envs (seed ``seed + 1000``) flown by the behaviour policy for ``eval_steps``
-    steps; windows of ``context + horizon`` entries inside one episode."""
+    """Held-out sequences [eval_envs, L] (see :func:`~mad.models.reconstruction.score_world_model`):
+    ``eval_envs`` envs (seed ``seed + 1000``) flown by the behaviour policy (``wander`` when the behaviour is a
+    learning agent, so that scores stay comparable as it changes) for ``eval_steps`` steps from their reset."""
     env = NavigationEnv(dataclasses.replace(cfg.env, n_envs=cfg.eval_envs, seed=cfg.seed + 1000))
     spaces = spaces_of(env)
     replay = build_replay(cfg.eval_envs * (2 * cfg.eval_steps + 2), env, spaces)
-    collector = Collector(env, replay, make_policy(cfg.behaviour, env, seed=cfg.seed + 1001))
+    behaviour = cfg.behaviour if cfg.behaviour in POLICIES else "wander"
+    collector = Collector(env, replay, make_policy(behaviour, env, seed=cfg.seed + 1001))
     for _ in range(cfg.eval_steps):
         collector.step()
-    length = cfg.context + cfg.horizon
-    return replay.windows(length, stride=length // 2)
+    return replay.sequences()
 
 
 def held_out_set(
     cfg: WorldModelTrainConfig, envs: int, steps: int, scene: str | None = None
 ) -> dict[str, torch.Tensor]:
-    """Windows for scoring a trained model after the fact: like :func:`evaluation_set` but from episodes the run
+    """Sequences for scoring a trained model after the fact: like :func:`evaluation_set` but from episodes the run
     never saw during training (seed ``seed + 2000``), ``envs`` x ``steps``, optionally in another scene kind."""
     env = (
         cfg.env if scene is None else dataclasses.replace(cfg.env, scene=dataclasses.replace(cfg.env.scene, kind=scene))
@@ -126,42 +126,70 @@ def held_out_set(
     return evaluation_set(dataclasses.replace(cfg, env=env, eval_envs=envs, eval_steps=steps, seed=cfg.seed + 1000))
 
 
+def world_model_step(
+    model: WorldModel, optimizer: torch.optim.Optimizer, batch: dict[str, torch.Tensor], where: str, run_dir: Path
+) -> dict[str, torch.Tensor]:
+    """One gradient step of the world-model loss on ``batch``; a non-finite loss stops with a clear message
+    (before the step, so the model and the last checkpoint in ``run_dir`` stay as they were)."""
+    loss, metrics, _ = model.loss(batch)
+    if not torch.isfinite(loss):
+        terms = ", ".join(f"{k}={float(v):.4g}" for k, v in metrics.items())
+        raise FloatingPointError(
+            f"non-finite world-model loss at {where} ({terms}); stopped, the last checkpoint in {str(run_dir)!r} "
+            "is intact"
+        )
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    metrics["grad_norm"] = torch.nn.utils.clip_grad_norm_(model.parameters(), model.cfg.grad_clip)
+    optimizer.step()
+    return metrics
+
+
 class WorldModelTrainer:
+    kind = "world_model"  # checkpoint kind
+
     def __init__(self, cfg: WorldModelTrainConfig, run_dir: str | Path, resume: bool = False):
         self.cfg, self.run_dir = cfg, Path(run_dir)
-        checkpoint_path = self.run_dir / CHECKPOINT
-        if resume and not checkpoint_path.is_file():
-            raise FileNotFoundError(f"--resume: no checkpoint at {str(checkpoint_path)!r}")
-        if not resume and checkpoint_path.is_file():
-            raise ValueError(f"{str(self.run_dir)!r} already holds a run; pass --resume or choose another --run-dir")
-        self.run_dir.mkdir(parents=True, exist_ok=True)
-        save_config(cfg, self.run_dir / CONFIG)
+        checkpoint_path = prepare_run_dir(run_dir, cfg, resume)
         torch.manual_seed(cfg.seed)
         self.env = NavigationEnv(cfg.env)
         self.spaces = spaces_of(self.env)
         self.model = WorldModel(cfg.model, self.spaces).to(self.env.device)
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=cfg.model.lr, eps=cfg.model.eps)
+        self.build_agent()
         self.replay = build_replay(cfg.replay.capacity, self.env, self.spaces)
         self.generator = torch.Generator().manual_seed(cfg.seed + 7)
         self.env_steps = 0
         self.updates = 0
+        self.train_seconds = 0.0  # wall time spent in train() over this run and the runs it resumed
         if resume:
             self._load(checkpoint_path)
         policy_seed = cfg.seed + 1 + self.updates  # a resumed run does not replay the same noise
-        self.collector = Collector(self.env, self.replay, make_policy(cfg.behaviour, self.env, seed=policy_seed))
+        self.collector = Collector(self.env, self.replay, self.behaviour_policy(policy_seed))
         self.eval_batch = evaluation_set(cfg)
         self.logger = MetricLogger(self.run_dir, tensorboard=cfg.tensorboard)
+
+    def parameter_counts(self) -> dict[str, int]:
+        return self.model.parameter_counts()
+
+    def build_agent(self) -> None:
+        """Hook for trainers that learn a policy beside the model (runs before a checkpoint is resumed)."""
+
+    def behaviour_policy(self, seed: int) -> Policy:
+        """The policy that collects the training data (a scripted one here; agents override this)."""
+        return make_policy(self.cfg.behaviour, self.env, seed=seed)
 
     # ------------------------------------------------------------------------------------------ checkpoints
     def payload(self) -> dict:
         return {
-            "kind": "world_model",
+            "kind": self.kind,
             "config": to_dict(self.cfg),
             "spaces": vars(self.spaces),
             "model": self.model.state_dict(),
             "optimizer": self.optimizer.state_dict(),
             "env_steps": self.env_steps,
             "updates": self.updates,
+            "train_seconds": self.train_seconds,
             "rng": rng_state(),
             "generator": self.generator.get_state(),
         }
@@ -176,6 +204,7 @@ class WorldModelTrainer:
         self.model.load_state_dict(payload["model"])
         self.optimizer.load_state_dict(payload["optimizer"])
         self.env_steps, self.updates = int(payload["env_steps"]), int(payload["updates"])
+        self.train_seconds = float(payload["train_seconds"])
         set_rng_state(payload["rng"])
         self.generator.set_state(payload["generator"])
         replay_path = self.run_dir / REPLAY
@@ -186,17 +215,7 @@ class WorldModelTrainer:
     def update(self) -> dict[str, torch.Tensor]:
         cfg = self.cfg
         batch = self.replay.sample(cfg.batch_size, cfg.sequence_length, self.generator)
-        loss, metrics, _ = self.model.loss(batch)
-        if not torch.isfinite(loss):
-            terms = ", ".join(f"{k}={float(v):.4g}" for k, v in metrics.items())
-            raise FloatingPointError(
-                f"non-finite world-model loss at update {self.updates} ({terms}); stopped, the last checkpoint in "
-                f"{str(self.run_dir)!r} is intact"
-            )
-        self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        metrics["grad_norm"] = torch.nn.utils.clip_grad_norm_(self.model.parameters(), cfg.model.grad_clip)
-        self.optimizer.step()
+        metrics = world_model_step(self.model, self.optimizer, batch, f"update {self.updates}", self.run_dir)
         self.updates += 1
         return metrics
 
@@ -219,6 +238,7 @@ class WorldModelTrainer:
         bar = tqdm(total=cfg.env_steps, initial=self.env_steps, unit="step", disable=progress is False)
         last_checkpoint, last_eval_at = time.monotonic(), self.env_steps
         started, started_steps, started_updates = time.monotonic(), self.env_steps, self.updates
+        seconds_before = self.train_seconds
         pending: list[dict[str, torch.Tensor]] = []
         evaluation: dict[str, float] = {}
         try:
@@ -236,17 +256,20 @@ class WorldModelTrainer:
                         record["env_steps_per_s"] = (self.env_steps - started_steps) / elapsed
                         record["updates_per_s"] = (self.updates - started_updates) / elapsed
                         record["updates"] = self.updates
+                        record["train_minutes"] = (seconds_before + elapsed) / 60.0
                         logged = self.logger.log(self.env_steps, record)
-                        bar.set_postfix(loss=f"{logged['loss/total']:.1f}", updates=self.updates)
+                        bar.set_postfix(progress_postfix(logged, self.updates))
                         pending = []
                 if self.env_steps - last_eval_at >= cfg.eval_every and self.updates:
                     evaluation = self.logger.log(self.env_steps, self.evaluate())
                     last_eval_at = self.env_steps
                     bar.write(_summary(self.env_steps, evaluation))
                 if time.monotonic() - last_checkpoint >= 60.0 * cfg.checkpoint_minutes:
+                    self.train_seconds = seconds_before + time.monotonic() - started
                     self.save()
                     last_checkpoint = time.monotonic()
             evaluation = self.logger.log(self.env_steps, self.evaluate())
+            self.train_seconds = seconds_before + time.monotonic() - started
             self.save()
         finally:
             bar.close()
@@ -258,14 +281,3 @@ def _summary(step: int, evaluation: dict[str, float]) -> str:
     keys = ("occupancy_f1", "visibility_iou", "velocity_error")
     parts = [f"{k}={evaluation[f'eval/posterior/{k}']:.3f}" for k in keys if f"eval/posterior/{k}" in evaluation]
     return f"[eval @ {step} env steps] posterior " + " ".join(parts)
-
-
-def load_world_model(path: str | Path, device: torch.device | str = "cpu") -> tuple[WorldModel, WorldModelTrainConfig]:
-    """The model (eval mode) and run config of a ``world_model`` checkpoint."""
-    payload = load_checkpoint(path, device)
-    if payload["kind"] != "world_model":
-        raise ValueError(f"{str(path)!r} holds a {payload['kind']!r} checkpoint, not a world model")
-    cfg = from_dict(WorldModelTrainConfig, payload["config"])
-    model = WorldModel(cfg.model, Spaces(**payload["spaces"])).to(device)
-    model.load_state_dict(payload["model"])
-    return model.eval(), cfg

@@ -69,7 +69,7 @@ def plot_rollout(
         f"{data['scene_kind']} rollout, policy {data['policy']}, {n_envs} envs x {steps} steps "
         f"(dt {float(data['dt']):.3g} s, seed {int(data['seed'])})"
     )
-    return _save(fig, out_png, dpi=110)
+    return save_figure(fig, out_png, dpi=110)
 
 
 def _episode_steps(data: dict[str, np.ndarray], env: int) -> np.ndarray:
@@ -536,7 +536,7 @@ def plot_grid(data: dict[str, np.ndarray], out_png: str | os.PathLike, env: int 
         transform=ax_text.transAxes,
     )
     fig.suptitle(f"{data['scene_kind']} rollout: {_frame_label(frame, env)}", fontsize=11)
-    return _save(fig, out_png, dpi=100)
+    return save_figure(fig, out_png, dpi=100)
 
 
 def animate_grid(
@@ -625,7 +625,7 @@ def _update_gif_frame(panels: dict, frame: dict, data: dict[str, np.ndarray], en
     panels["counts"].set_text(_map_counts(frame).replace("; o", "\no"))
 
 
-def _save(fig, out_png, dpi: int) -> Path:
+def save_figure(fig, out_png, dpi: int) -> Path:
     """Write ``fig`` as PNG (creating the folder) and close it."""
     out = Path(out_png)
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -29,7 +30,7 @@ from tqdm import tqdm
 
 from mad.config import to_dict
 from mad.envs.navigation import NavigationConfig, NavigationEnv
-from mad.envs.policies import POLICIES, make_policy
+from mad.envs.policies import POLICIES, Policy, make_policy
 from mad.sim import dynamics
 from mad.sim.camera import Camera
 from mad.sim.dynamics import QuadState
@@ -111,19 +112,29 @@ def _episode_fields(env: NavigationEnv, ids: Tensor, obs: dict[str, Tensor]) -> 
     return out
 
 
-def collect_rollout(env_cfg: NavigationConfig, steps: int, policy: str, progress: bool | None = None) -> dict:
+def collect_rollout(
+    env_cfg: NavigationConfig,
+    steps: int,
+    policy: str | Callable[[NavigationEnv], Policy],
+    progress: bool | None = None,
+    label: str | None = None,
+) -> dict:
     """Run ``policy`` for ``steps`` control periods in a fresh env and return the rollout arrays (see module doc).
 
-    ``progress``: show a tqdm bar (None: only on a terminal).
+    ``policy``: a scripted policy name, or a function of the env that builds a policy (a trained agent; it sees
+    the observation plus ``is_first``, like in :class:`~mad.algos.collect.Collector`); ``label`` names it in the
+    metadata (default: the name). ``progress``: show a tqdm bar (None: only on a terminal).
     """
     if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
         raise ValueError(f"steps must be a positive integer, got {steps!r}")
-    if policy not in POLICIES:
+    if isinstance(policy, str) and policy not in POLICIES:
         raise ValueError(f"policy={policy!r} is not allowed; choose one of {', '.join(POLICIES)}")
     env = NavigationEnv(env_cfg)
-    act = make_policy(policy, env)
+    act = make_policy(policy, env) if isinstance(policy, str) else policy(env)
+    label = label or (policy if isinstance(policy, str) else "agent")
     n = env.n_envs
     obs = env.reset()
+    is_first = torch.ones(n, dtype=torch.bool, device=env.device)
     every = torch.arange(n, device=env.device)
     episodes = [_episode_fields(env, every, obs)]
     current = np.arange(n, dtype=np.int32)  # episode row of each env
@@ -136,9 +147,10 @@ def collect_rollout(env_cfg: NavigationConfig, steps: int, policy: str, progress
 
     with torch.no_grad():
         for _ in tqdm(range(steps), desc="rollout", unit="step", disable=(None if progress is None else not progress)):
-            action = act(obs).to(env.device, torch.float32)
+            action = act({**obs, "is_first": is_first}).to(env.device, torch.float32)
             command = dynamics.clip_command(action, env.params)  # before step: a reset re-samples env.params
             obs, reward, terminated, truncated, info = env.step(action)
+            is_first = terminated | truncated
             final = info["final_observation"]
             for key, value in _state_fields(info["final_state"]).items():
                 record(key, value)
@@ -170,7 +182,7 @@ def collect_rollout(env_cfg: NavigationConfig, steps: int, policy: str, progress
     for key in episodes[0]:
         data[key] = np.concatenate([chunk[key] for chunk in episodes])
     data["episode_start_step"] = _episode_start_steps(data, n, steps)
-    data.update(_metadata(env, env_cfg, steps, policy))
+    data.update(_metadata(env, env_cfg, steps, label))
     return data
 
 

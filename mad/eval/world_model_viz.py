@@ -19,7 +19,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 import torch
 
-from mad.eval.plots import _save
+from mad.eval.plots import save_figure
 from mad.models.rssm import index
 from mad.models.world_model import WorldModel
 
@@ -104,7 +104,7 @@ def imagination_figure(
         fontsize=9,
     )
     fig.tight_layout(rect=(0, 0.05, 1, 0.95))
-    return _save(fig, out_png, dpi)
+    return save_figure(fig, out_png, dpi)
 
 
 def training_curves_figure(records: list[dict], out_png: str | Path, dpi: int = 110) -> Path:
@@ -145,4 +145,4 @@ def training_curves_figure(records: list[dict], out_png: str | Path, dpi: int = 
     right.legend(fontsize=8, loc="lower left")
     right.grid(alpha=0.3)
     fig.tight_layout()
-    return _save(fig, out_png, dpi)
+    return save_figure(fig, out_png, dpi)

@@ -1,8 +1,11 @@
 """How well a world model reconstructs and predicts: the paper's Fig. 9 metrics and the map scores of issue 4.
 
-:func:`score_world_model` takes evaluation windows [B, L] (keys of ``WorldModel.loss``, each window inside one
-episode) and reports, for the posterior (filtered over the whole window, scored on steps ``context ..``) and for
-open-loop prior rollouts of ``k = 1 .. horizon`` steps after a ``context``-step posterior (real actions):
+:func:`score_world_model` takes held-out sequences [B, L] (keys of ``WorldModel.loss``; each row one env's
+consecutive entries, episodes separated by ``is_first``) and filters each row from its start, resetting at every
+episode start, the way a deployed model runs: so the model has seen everything the true visibility map (which
+accumulates over the episode) holds. It reports, for the posterior (scored on the steps at least ``context``
+entries into their episode) and for open-loop prior rollouts of ``k = 1 .. horizon`` steps from the posterior of
+such a step (the recorded actions; starts every ``stride`` steps where the episode lasts the horizon):
 
 - occupancy inside visible voxels (threshold 0.5): precision, recall, F1, IoU (micro-averaged);
 - visibility: accuracy and IoU;
@@ -21,6 +24,8 @@ from torch import Tensor
 
 from mad.models.rssm import index
 from mad.models.world_model import UP, VELOCITY, WorldModel
+
+MAPS = ("occupancy", "visibility")
 
 
 def map_scores(occupancy: Tensor, visibility: Tensor, true_occupancy: Tensor, true_visibility: Tensor) -> dict:
@@ -42,9 +47,8 @@ def map_scores(occupancy: Tensor, visibility: Tensor, true_occupancy: Tensor, tr
     }
 
 
-def _decoded_scores(model: WorldModel, feature: Tensor, batch: dict[str, Tensor], steps: slice) -> dict:
-    out = model.decode(feature)
-    truth = {key: value[:, steps] for key, value in batch.items()}
+def _decoded_scores(model: WorldModel, out: dict[str, Tensor], truth: dict[str, Tensor]) -> dict:
+    """Scores of the heads' predictions ``out`` (:meth:`WorldModel.decode`) against ``truth`` ([N, ...])."""
     scores = {}
     if "occupancy" in out:
         scores.update(map_scores(out["occupancy"] > 0, out["visibility"] > 0, truth["occupancy"], truth["visibility"]))
@@ -59,20 +63,19 @@ def _decoded_scores(model: WorldModel, feature: Tensor, batch: dict[str, Tensor]
     return scores
 
 
-def _baselines(batch: dict[str, Tensor], last: Tensor, steps: slice) -> dict:
-    """Trivial predictors of the maps at ``steps``: all free; the best constant maps (each voxel set where it is
-    set in most of the scored frames: fitted on the truth itself, so optimistic); the maps at ``last`` (one
-    index per target step: the last observed frame)."""
-    occupancy, visibility = batch["occupancy"][:, steps], batch["visibility"][:, steps]
+def _baselines(truth: dict[str, Tensor], last: dict[str, Tensor]) -> dict:
+    """Trivial predictors of the true maps ``truth`` [N, V]: all free; the best constant maps (each voxel set where
+    it is set in most of the scored frames: fitted on the truth itself, so optimistic); the maps ``last`` [N, V]
+    (the last observed frame of each scored step)."""
+    occupancy, visibility = truth["occupancy"], truth["visibility"]
     free = map_scores(torch.zeros_like(occupancy), visibility, occupancy, visibility)
-    frames = occupancy.flatten(0, -2)
-    seen = visibility.flatten(0, -2).float()
-    constant_occupancy = (frames.float() * seen).sum(0) > 0.5 * seen.sum(0)  # [V]: occupied in most views
+    seen = visibility.float()
+    constant_occupancy = (occupancy.float() * seen).sum(0) > 0.5 * seen.sum(0)  # [V]: occupied in most views
     constant_visibility = seen.mean(0) > 0.5
     constant = map_scores(
         constant_occupancy.expand_as(occupancy), constant_visibility.expand_as(visibility), occupancy, visibility
     )
-    previous = map_scores(batch["occupancy"][:, last], batch["visibility"][:, last], occupancy, visibility)
+    previous = map_scores(last["occupancy"], last["visibility"], occupancy, visibility)
     return {
         "all_free_occupancy_f1": free["occupancy_f1"],
         "constant_occupancy_f1": constant["occupancy_f1"],
@@ -82,37 +85,96 @@ def _baselines(batch: dict[str, Tensor], last: Tensor, steps: slice) -> dict:
     }
 
 
+def _f1_by_level(occupancy: Tensor, truth: dict[str, Tensor], model: WorldModel) -> list[float]:
+    """Occupancy F1 inside visible voxels per grid level, lowest first (where the ground or obstacles are)."""
+    levels = model.spaces.grid_shape[2]
+    level = torch.arange(occupancy.shape[-1], device=occupancy.device) % levels
+    out = []
+    for z in range(levels):
+        pick = level == z
+        scores = map_scores(
+            occupancy[:, pick], truth["visibility"][:, pick], truth["occupancy"][:, pick], truth["visibility"][:, pick]
+        )
+        out.append(scores["occupancy_f1"])
+    return out
+
+
+def steps_into_episode(is_first: Tensor) -> Tensor:
+    """Entries since the last episode start [B, L] (0 at an ``is_first`` entry; a row's first entry counts as a
+    start)."""
+    since = torch.zeros(is_first.shape, dtype=torch.long, device=is_first.device)
+    for t in range(1, is_first.shape[1]):
+        since[:, t] = torch.where(is_first[:, t], 0, since[:, t - 1] + 1)
+    return since
+
+
+def rollout_starts(is_first: Tensor, context: int, horizon: int, stride: int) -> tuple[Tensor, Tensor]:
+    """(rows, steps) of the prior-rollout starts: steps at least ``context - 1`` entries into their episode whose
+    next ``horizon`` entries stay in it, every ``stride``-th such step of each episode."""
+    since = steps_into_episode(is_first)
+    length = is_first.shape[1]
+    ends = torch.zeros_like(is_first)  # entries followed by an episode start within the horizon
+    for k in range(1, horizon + 1):
+        ends[:, : length - k] |= is_first[:, k:]
+    ends[:, length - horizon :] = True
+    valid = (since >= context - 1) & ~ends & ((since - (context - 1)) % stride == 0)
+    return valid.nonzero(as_tuple=True)
+
+
 @torch.no_grad()
-def score_world_model(model: WorldModel, batch: dict[str, Tensor], context: int = 4, horizon: int = 16) -> dict:
-    """``{"posterior": {...}, "prior": [{"k": 1, ...}, ...]}`` on windows [B, L] with L >= context + horizon."""
-    length = batch["depth"].shape[1]
-    if length < context + horizon or context < 1:
-        raise ValueError(f"windows of {length} steps are too short for context {context} + horizon {horizon}")
+def score_world_model(
+    model: WorldModel, sequences: dict[str, Tensor], context: int = 4, horizon: int = 16, stride: int = 8
+) -> dict:
+    """``{"posterior": {...}, "prior": [{"k": 1, ...}, ...], "counts": {...}}`` on sequences [B, L]."""
+    if context < 1 or horizon < 1 or stride < 1:
+        raise ValueError(f"context, horizon and stride must be >= 1, got {context}, {horizon}, {stride}")
     was_training = model.training
     model.eval()
     try:
-        posterior, _ = model.observe(batch, sample=False)
-        steps = slice(context, length)
-        result = {
-            "posterior": {
-                **_decoded_scores(model, posterior.feature[:, steps], batch, steps),
-                **{
-                    f"baseline/{k}": v
-                    for k, v in _baselines(batch, torch.arange(context - 1, length - 1), steps).items()
-                },
-            }
-        }
-        start = index(posterior, (slice(None), context - 1))
-        imagined = model.rssm.imagine(start, batch["action"][:, context : context + horizon], sample=False)
+        posterior, _ = model.observe(sequences, sample=False)
+        is_first = sequences["is_first"].clone()
+        is_first[:, 0] = True
+        scored = steps_into_episode(is_first) >= context  # [B, L]
+        rows, steps = scored.nonzero(as_tuple=True)
+        if rows.numel() == 0:
+            raise ValueError(f"no step is {context} entries into an episode; collect longer sequences")
+        truth = {key: value[rows, steps] for key, value in sequences.items()}
+        decoded = model.decode(posterior.feature[rows, steps])
+        result = {"posterior": _decoded_scores(model, decoded, truth)}
+        maps = MAPS if "occupancy" in decoded else ()  # baselines only where the model predicts maps
+        last = {key: sequences[key][rows, steps - 1] for key in maps}
+        if last:
+            result["posterior"].update({f"baseline/{k}": v for k, v in _baselines(truth, last).items()})
+            result["posterior_occupancy_f1_by_level"] = _f1_by_level(decoded["occupancy"] > 0, truth, model)
+        start_rows, start_steps = rollout_starts(is_first, context, horizon, stride)
+        result["counts"] = {"scored_steps": int(rows.numel()), "rollouts": int(start_rows.numel())}
+        if start_rows.numel() == 0:
+            raise ValueError(f"no episode lasts {context} + {horizon} entries; collect longer sequences")
+        offsets = torch.arange(1, horizon + 1, device=start_steps.device)
+        future = start_steps[:, None] + offsets  # [R, K]
+        start = index(posterior, (start_rows, start_steps))
+        imagined = model.rssm.imagine(start, sequences["action"][start_rows[:, None], future], sample=False)
+        last = {key: sequences[key][start_rows, start_steps] for key in maps}
         rollout = []
         for k in range(1, horizon + 1):
-            target = slice(context + k - 1, context + k)
-            scores = _decoded_scores(model, imagined.feature[:, k - 1 : k], batch, target)
-            scores.update(
-                {f"baseline/{n}": v for n, v in _baselines(batch, torch.tensor([context - 1]), target).items()}
-            )
+            truth = {key: value[start_rows, future[:, k - 1]] for key, value in sequences.items()}
+            scores = _decoded_scores(model, model.decode(imagined.feature[:, k - 1]), truth)
+            if last:
+                scores.update({f"baseline/{n}": v for n, v in _baselines(truth, last).items()})
             rollout.append({"k": k, **scores})
         result["prior"] = rollout
         return result
     finally:
         model.train(was_training)
+
+
+def episode_windows(sequences: dict[str, Tensor], length: int) -> dict[str, Tensor]:
+    """The first ``length`` entries of every episode in ``sequences`` [B, L] that lasts that long: windows
+    [W, length] that start at an episode start (so nothing in their maps predates the window)."""
+    is_first = sequences["is_first"].clone()
+    is_first[:, 0] = True
+    rows, steps = rollout_starts(is_first, 1, length - 1, stride=1 << 30)
+    if rows.numel() == 0:
+        raise ValueError(f"no episode lasts {length} entries; collect longer sequences")
+    span = steps[:, None] + torch.arange(length, device=steps.device)
+    return {key: value[rows[:, None], span] for key, value in sequences.items()}

@@ -34,6 +34,9 @@ class State:
         """``concat(h, flatten(z))`` [..., D + G C]: the input of every head."""
         return torch.cat([self.deter, self.stoch.flatten(-2)], -1)
 
+    def detach(self) -> State:
+        return State(self.deter.detach(), self.stoch.detach(), self.logits.detach())
+
 
 class LayerNormGRUCell(nn.Module):
     """GRU cell with one fused linear layer and layer norm over the gates; update gate bias -1 (DreamerV3)."""

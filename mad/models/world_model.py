@@ -18,6 +18,8 @@ MAD-PPO / MAD-SHAC); ``depth_decoder="detached"`` for pictures only.
 
 from __future__ import annotations
 
+import math
+from collections.abc import Collection
 from dataclasses import dataclass
 
 import torch
@@ -26,12 +28,13 @@ from torch import Tensor, nn
 
 from mad.config import ConfigError, check_choice, check_range
 from mad.models.distributions import TwoHot, categorical_kl, free_bits_kl, symexp, symlog
-from mad.models.networks import MLP, DepthDecoder, DepthEncoder
+from mad.models.networks import MLP, ConvGridDecoder, DenseGridDecoder, DepthDecoder, DepthEncoder
 from mad.models.rssm import RSSM, State
 
 TARGET_VELOCITY = slice(0, 3)  # of the 9-d sensory vector [v_tar, v, up]
 VELOCITY = slice(3, 6)
 UP = slice(6, 9)
+HEADS = ("occupancy", "visibility", "depth", "sensory", "reward", "continuation")
 LOSS_TERMS = ("occupancy", "visibility", "depth", "sensory", "reward", "continuation", "dynamics", "representation")
 
 
@@ -47,7 +50,10 @@ class WorldModelConfig:
     classes: int = 16  # ... of this many classes each
     units: int = 256  # hidden units of the MLPs
     layers: int = 2  # hidden layers of the heads
-    grid_units: int = 256  # hidden units of the occupancy / visibility heads
+    grid_head: str = "dense"  # occupancy / visibility decoder: "dense" (one MLP per map) or "conv" (plan-view deconv)
+    grid_units: int = 256  # hidden units of the dense grid heads
+    grid_channels: int = 32  # last hidden-stage channels of the conv grid head (doubling per coarser stage)
+    grid_stages: int = 2  # transposed-convolution stages of the conv grid head
     cnn_channels: int = 16  # first conv stage width (doubles per stage)
     cnn_stages: int = 3
     embed: int = 256  # depth feature size
@@ -67,10 +73,15 @@ class WorldModelConfig:
         check_choice("model.target", self.target, ("grids", "depth"))
         check_choice("model.sensory_decoder", self.sensory_decoder, ("attached", "detached", "off"))
         check_choice("model.depth_decoder", self.depth_decoder, ("off", "detached"))
-        for name in ("deter", "groups", "classes", "units", "grid_units", "cnn_channels", "embed", "sensory_embed"):
+        check_choice("model.grid_head", self.grid_head, ("dense", "conv"))
+        for name in (
+            "deter", "groups", "classes", "units", "grid_units", "grid_channels", "cnn_channels", "embed",
+            "sensory_embed",
+        ):  # fmt: skip
             check_range(f"model.{name}", getattr(self, name), 1, 1 << 16)
         check_range("model.layers", self.layers, 0, 16)
         check_range("model.cnn_stages", self.cnn_stages, 1, 6)
+        check_range("model.grid_stages", self.grid_stages, 1, 6)
         check_range("model.unimix", self.unimix, 0.0, 1.0)
         check_range("model.reward_bins", self.reward_bins, 2, 4096)
         for name in ("kl_dynamics", "kl_representation", "free_bits", "recon_scale", "occupancy_positive_weight"):
@@ -89,14 +100,21 @@ class WorldModelConfig:
 
 @dataclass(frozen=True)
 class Spaces:
-    """What the model is built for: image size and range, sensory and action sizes, voxel count."""
+    """What the model is built for: image size and range, sensory and action sizes, grid shape (X, Y, Z)."""
 
     height: int = 18
     width: int = 32
     max_range: float = 5.0
     sensory: int = 9
     actions: int = 3
-    n_voxels: int = 4000
+    grid_shape: tuple[int, int, int] = (20, 20, 10)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "grid_shape", tuple(int(n) for n in self.grid_shape))
+
+    @property
+    def n_voxels(self) -> int:
+        return math.prod(self.grid_shape)
 
 
 class WorldModel(nn.Module):
@@ -116,8 +134,11 @@ class WorldModel(nn.Module):
         self.rssm = RSSM(embed, spaces.actions, cfg.deter, cfg.groups, cfg.classes, cfg.units, cfg.unimix)
         feature = self.rssm.feature_size
         grids = cfg.target == "grids"
-        self.occupancy_head = MLP(feature, spaces.n_voxels, cfg.grid_units, cfg.layers) if grids else None
-        self.visibility_head = MLP(feature, spaces.n_voxels, cfg.grid_units, cfg.layers) if grids else None
+        self.grid_head: nn.Module | None = None  # logits [..., 2 (occupancy, visibility), V]
+        if grids and cfg.grid_head == "dense":
+            self.grid_head = DenseGridDecoder(feature, spaces.grid_shape, 2, cfg.grid_units, cfg.layers)
+        elif grids:
+            self.grid_head = ConvGridDecoder(feature, spaces.grid_shape, 2, cfg.grid_channels, cfg.grid_stages)
         has_depth = cfg.target == "depth" or cfg.depth_decoder == "detached"
         self.depth_head = (
             DepthDecoder(feature, spaces.height, spaces.width, cfg.cnn_channels, cfg.cnn_stages) if has_depth else None
@@ -143,37 +164,38 @@ class WorldModel(nn.Module):
         embed = self.encode(batch["depth"], batch["proprioception"])
         return self.rssm.observe(embed, batch["action"], batch["is_first"], state, sample)
 
-    def heads(self, feature: Tensor) -> dict[str, Tensor]:
-        """Raw head outputs of features [..., F]: ``occupancy`` / ``visibility`` logits [..., V], ``depth``
-        (normalised by the range) [..., H, W], ``sensory`` (symlog) [..., S], ``reward`` two-hot logits,
-        ``continuation`` logit; detached heads read ``feature.detach()``."""
+    def heads(self, feature: Tensor, names: Collection[str] = HEADS) -> dict[str, Tensor]:
+        """Raw outputs of the heads in ``names`` (those that exist) for features [..., F]: ``occupancy`` /
+        ``visibility`` logits [..., V], ``depth`` (normalised by the range) [..., H, W], ``sensory`` (symlog)
+        [..., S], ``reward`` two-hot logits, ``continuation`` logit; detached heads read ``feature.detach()``."""
         cfg = self.cfg
         detached = feature.detach()
         out = {}
-        if self.occupancy_head is not None:
-            out["occupancy"] = self.occupancy_head(feature)
-            out["visibility"] = self.visibility_head(feature)
-        if self.depth_head is not None:
+        if self.grid_head is not None and {"occupancy", "visibility"} & set(names):
+            out["occupancy"], out["visibility"] = self.grid_head(feature).unbind(-2)
+        if self.depth_head is not None and "depth" in names:
             out["depth"] = self.depth_head(feature if cfg.target == "depth" else detached)
-        if self.sensory_head is not None:
+        if self.sensory_head is not None and "sensory" in names:
             out["sensory"] = self.sensory_head(detached if cfg.sensory_decoder == "detached" else feature)
-        if self.reward_head is not None:
+        if self.reward_head is not None and "reward" in names:
             out["reward"] = self.reward_head(feature)
-        out["continuation"] = self.continuation_head(feature)[..., 0]
+        if "continuation" in names:
+            out["continuation"] = self.continuation_head(feature)[..., 0]
         return out
 
-    def decode(self, feature: Tensor) -> dict[str, Tensor]:
-        """Predictions from features [..., F]: ``occupancy`` / ``visibility`` logits [..., V], ``depth`` [..., H, W]
-        (m), ``sensory`` [..., S] (the model's sensory dims), ``reward`` (mean) and ``continuation`` (probability),
-        where the heads exist."""
-        out = self.heads(feature)
+    def decode(self, feature: Tensor, names: Collection[str] = HEADS) -> dict[str, Tensor]:
+        """Predictions of the heads in ``names`` from features [..., F]: ``occupancy`` / ``visibility`` logits
+        [..., V], ``depth`` [..., H, W] (m), ``sensory`` [..., S] (the model's sensory dims), ``reward`` (mean) and
+        ``continuation`` (probability), where the heads exist."""
+        out = self.heads(feature, names)
         if "depth" in out:
             out["depth"] = out["depth"] * self.spaces.max_range
         if "sensory" in out:
             out["sensory"] = symexp(out["sensory"])
         if "reward" in out:
             out["reward"] = self.two_hot.mean(out["reward"])
-        out["continuation"] = torch.sigmoid(out["continuation"])
+        if "continuation" in out:
+            out["continuation"] = torch.sigmoid(out["continuation"])
         return out
 
     # ------------------------------------------------------------------------------------------------ loss

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -88,3 +89,18 @@ def test_state_dict_round_trip():
 
 def test_default_bytes_per_entry():
     assert Replay(100, 1, (18, 32), 9, 3, 4000).bytes_per_entry == 2206
+
+
+def test_sequences_are_every_env_in_order_and_refuse_a_wrapped_replay():
+    replay = _replay(capacity=30, n_envs=3)
+    for step in range(6):
+        replay.add(_entry(3, step, torch.full((3,), step == 0)))
+    replay.add(_entry(1, 6, torch.zeros(1, dtype=torch.bool)), torch.tensor([2]))  # env 2 one entry ahead
+    sequences = replay.sequences()
+    assert sequences["reward"].shape == (3, 6)  # cut to the shortest env
+    assert torch.equal(sequences["reward"], torch.arange(6.0).expand(3, 6))
+    assert torch.equal(sequences["proprioception"][:, :, 0], torch.arange(3.0)[:, None].expand(3, 6))
+    for step in range(6, 12):
+        replay.add(_entry(3, step, torch.zeros(3, dtype=torch.bool)))
+    with pytest.raises(ValueError, match="wrapped"):
+        replay.sequences()

@@ -7,12 +7,9 @@ import json
 import pytest
 import torch
 
-from mad.algos.world_model_trainer import (
-    CHECKPOINT,
-    WorldModelTrainConfig,
-    WorldModelTrainer,
-    load_world_model,
-)
+from mad.algos.checkpoints import load_world_model
+from mad.algos.run import CHECKPOINT
+from mad.algos.world_model_trainer import WorldModelTrainConfig, WorldModelTrainer
 from mad.cli import main
 from mad.config import ConfigError, load_config
 from mad.models.reconstruction import score_world_model

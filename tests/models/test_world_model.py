@@ -14,7 +14,7 @@ from mad.models.world_model import Spaces, WorldModel, WorldModelConfig
 TINY = WorldModelConfig(
     deter=16, groups=4, classes=4, units=16, layers=1, grid_units=16, cnn_channels=4, embed=16, sensory_embed=8
 )
-SPACES = Spaces(height=18, width=32, n_voxels=120)
+SPACES = Spaces(height=18, width=32, grid_shape=(4, 6, 5))  # 120 voxels
 
 
 def _batch(b=2, t=5, seed=0, spaces=SPACES):
@@ -39,6 +39,7 @@ VARIANTS = {
     "sensory-off": {"sensory_decoder": "off"},
     "task-agnostic": {"task_agnostic": True},
     "depth-for-pictures": {"depth_decoder": "detached"},
+    "conv-grid-head": {"grid_head": "conv"},
 }
 
 
@@ -87,14 +88,14 @@ def test_task_agnostic_model_ignores_target_velocity():
 
 
 class _FixedLogits(torch.nn.Module):
-    """A stand-in occupancy head that returns its own logits parameter [B, T, V]."""
+    """A stand-in grid head whose occupancy logits are its own parameter [B, T, V] (visibility logits zero)."""
 
     def __init__(self, logits):
         super().__init__()
         self.logits = torch.nn.Parameter(logits)
 
     def forward(self, feature):
-        return self.logits
+        return torch.stack([self.logits, torch.zeros_like(self.logits)], -2)
 
 
 def test_occupancy_loss_ignores_invisible_voxels():
@@ -104,10 +105,10 @@ def test_occupancy_loss_ignores_invisible_voxels():
     batch = _batch()
     invisible = ~batch["visibility"]
     logits = torch.randn(2, 5, 120, generator=torch.Generator().manual_seed(3))
-    model.occupancy_head = _FixedLogits(logits.clone())
+    model.grid_head = _FixedLogits(logits.clone())
 
     def occupancy_term(batch, logits):
-        model.occupancy_head.logits.data.copy_(logits)
+        model.grid_head.logits.data.copy_(logits)
         torch.manual_seed(1)
         return model.loss(batch)[1]["loss/occupancy"]
 
@@ -117,10 +118,10 @@ def test_occupancy_loss_ignores_invisible_voxels():
     flipped = {**batch, "occupancy": torch.where(invisible, ~batch["occupancy"], batch["occupancy"])}
     assert torch.equal(base, occupancy_term(flipped, logits))
     assert not torch.equal(base, occupancy_term(batch, torch.where(invisible, logits, logits + 1.0)))
-    model.occupancy_head.logits.data.copy_(logits)
+    model.grid_head.logits.data.copy_(logits)
     torch.manual_seed(1)
     model.loss(batch)[0].backward()
-    grad = model.occupancy_head.logits.grad
+    grad = model.grid_head.logits.grad
     assert (grad[invisible] == 0).all() and (grad[~invisible] != 0).all()
 
 
@@ -189,9 +190,29 @@ def test_occupancy_positive_weight_scales_only_occupied_voxels():
     for weight in (1.0, 3.0):
         for occupied in (True, False):
             model = WorldModel(dataclasses.replace(TINY, occupancy_positive_weight=weight), SPACES)
-            model.occupancy_head = _FixedLogits(torch.zeros(2, 5, 120))
+            model.grid_head = _FixedLogits(torch.zeros(2, 5, 120))
             filled = {**batch, "occupancy": torch.full_like(batch["occupancy"], occupied)}
             torch.manual_seed(0)
             terms[weight, occupied] = model.loss(filled)[1]["loss/occupancy"]
     assert torch.allclose(terms[3.0, True], 3 * terms[1.0, True])
     assert torch.allclose(terms[3.0, False], terms[1.0, False])
+
+
+def test_conv_grid_head_lays_levels_out_like_the_grid():
+    """With zero weights the conv head's logits are its output biases, one per (map, level) channel: voxel v
+    (index ``(ix * Y + iy) * Z + iz``, the grid's layout) must get the bias of level ``v % Z`` of its map."""
+    from mad.models.networks import ConvGridDecoder, _upsampling_plan
+
+    assert _upsampling_plan((20, 20), 2) == ((5, 5), [(2, 2), (2, 2)])
+    assert _upsampling_plan((4, 6), 2) == ((2, 3), [(1, 1), (2, 2)])
+    shape = (4, 6, 5)
+    head = ConvGridDecoder(7, shape, 2, 4, 2)
+    last = head.ups[-1]
+    torch.nn.init.zeros_(last.weight)
+    bias = torch.arange(2 * shape[2], dtype=torch.float32)  # channel = map * Z + level
+    last.bias.data.copy_(bias)
+    logits = head(torch.randn(3, 7))
+    assert logits.shape == (3, 2, 120)
+    level = torch.arange(120) % shape[2]
+    for m in range(2):
+        assert torch.equal(logits[:, m], (m * shape[2] + level).float().expand(3, -1))

@@ -9,7 +9,8 @@ model:
   classes: 16
   units: 256
   layers: 2
-  grid_units: 256
+  grid_head: conv
+  grid_channels: 32
   cnn_channels: 16
   embed: 256
   sensory_embed: 64

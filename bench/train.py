@@ -1,0 +1,82 @@
+"""Training throughput of each learner's preset: env steps and updates per second, updates included.
+
+    python bench/train.py --algo mad-dreamer dreamer ppo shac --preset cpu --seconds 60 --repeats 3
+
+Each repeat trains a fresh run (in a temporary folder, TensorBoard off) for ``--seconds`` of wall time after its
+first update (the world-model agents first collect their prefill without updating; that phase is not timed),
+and reads the rates off its ``metrics.jsonl`` between the first and the last record. Prints one JSON line per
+algorithm (``{"bench": "train", ...}``) with the medians over repeats. For scale, on this machine kind: DiffAero's
+PPO trains at about 3,900 env-steps/s (n_envs 256, 18x32 camera) and its DreamerV3 at about 6.6 env-steps/s.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import tempfile
+from pathlib import Path
+
+import torch
+
+from mad.algos.registry import ALGORITHMS
+from mad.config import load_config
+from mad.utils.metrics import read_metrics
+
+PREFILL_STEPS_PER_S = 400.0  # a conservative collection rate, to size the untimed prefill phase
+
+
+def rates(run_dir: Path) -> dict[str, float]:
+    """(env steps, updates) per second between the first and the last metric record of a run."""
+    records = [r for r in read_metrics(run_dir / "metrics.jsonl") if "train_minutes" in r and "updates" in r]
+    if len(records) < 2:
+        raise RuntimeError(f"{run_dir}: fewer than two metric records; raise --seconds")
+    first, last = records[0], records[-1]
+    seconds = 60.0 * (last["train_minutes"] - first["train_minutes"])
+    return {
+        "env_steps_per_s": (last["step"] - first["step"]) / seconds,
+        "updates_per_s": (last["updates"] - first["updates"]) / seconds,
+        "timed_seconds": seconds,
+        "timed_env_steps": last["step"] - first["step"],
+    }
+
+
+def bench(algo: str, preset: str, seconds: float, repeats: int) -> dict:
+    algorithm = ALGORITHMS[algo]
+    name = f"{algorithm.presets}/{preset}"
+    base = load_config(algorithm.config, name)
+    untimed = getattr(base, "prefill", 0) / PREFILL_STEPS_PER_S  # collection before the first update
+    overrides = ["tensorboard=false", f"time_limit_minutes={(seconds + untimed) / 60.0}"]
+    if hasattr(base, "save_replay"):  # world-model agents: no replay files, no held-out scoring in the window
+        overrides += ["save_replay=false", f"eval_every={10**12}", "log_every=5"]
+    runs = []
+    for repeat in range(repeats):
+        cfg = load_config(algorithm.config, name, [*overrides, f"seed={repeat}"])
+        with tempfile.TemporaryDirectory() as folder:
+            trainer = algorithm.trainer(cfg, Path(folder) / "run")
+            trainer.train(progress=False)
+            runs.append(rates(Path(folder) / "run"))
+    return {
+        "bench": "train",
+        "algo": algo,
+        "preset": preset,
+        "n_envs": cfg.env.n_envs,
+        "threads": torch.get_num_threads(),
+        "repeats": repeats,
+        **{key: statistics.median(r[key] for r in runs) for key in runs[0]},
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--algo", nargs="+", choices=list(ALGORITHMS), default=list(ALGORITHMS))
+    parser.add_argument("--preset", default="cpu")
+    parser.add_argument("--seconds", type=float, default=60.0, help="timed wall time per repeat")
+    parser.add_argument("--repeats", type=int, default=3)
+    args = parser.parse_args()
+    for algo in args.algo:
+        print(json.dumps(bench(algo, args.preset, args.seconds, args.repeats)), flush=True)
+
+
+if __name__ == "__main__":
+    main()

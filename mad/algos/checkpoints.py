@@ -1,0 +1,102 @@
+"""Loading the checkpoints the trainers write, by their ``kind``: the run config, the world model, the agent."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+
+import torch
+
+from mad.algos.dreamer import ActorCritic
+from mad.algos.dreamer_trainer import DreamerTrainConfig, dreamer_policy
+from mad.algos.features import FeatureActor
+from mad.algos.latent_policy import LatentPolicy
+from mad.algos.mad_on_policy import MADPPOTrainConfig, MADSHACTrainConfig
+from mad.algos.ppo_trainer import PPOPolicy, PPOTrainConfig, build_depth_actor
+from mad.algos.shac_trainer import SHACTrainConfig
+from mad.algos.world_model_trainer import WorldModelTrainConfig, spaces_of
+from mad.config import from_dict
+from mad.envs.navigation import NavigationEnv
+from mad.envs.policies import Policy
+from mad.models.world_model import Spaces, WorldModel, WorldModelConfig
+from mad.utils.checkpoint import load_checkpoint
+
+CONFIGS = {
+    "world_model": WorldModelTrainConfig,
+    "dreamer": DreamerTrainConfig,
+    "ppo": PPOTrainConfig,
+    "shac": SHACTrainConfig,
+    "mad-ppo": MADPPOTrainConfig,
+    "mad-shac": MADSHACTrainConfig,
+}
+
+
+def load_run(path: str | Path, device: torch.device | str = "cpu") -> tuple[dict, WorldModelTrainConfig]:
+    """The payload and the parsed run config of a trainer checkpoint (any kind of :data:`CONFIGS`)."""
+    payload = load_checkpoint(path, device)
+    kind = payload.get("kind")
+    if kind not in CONFIGS:
+        raise ValueError(f"{str(path)!r} holds a {kind!r} checkpoint; expected one of {', '.join(CONFIGS)}")
+    return payload, from_dict(CONFIGS[kind], payload["config"])
+
+
+def load_world_model(path: str | Path, device: torch.device | str = "cpu") -> tuple[WorldModel, WorldModelTrainConfig]:
+    """The world model (eval mode) and run config of a ``world_model`` or agent checkpoint."""
+    payload, cfg = load_run(path, device)
+    if "model" not in payload:
+        raise ValueError(f"{str(path)!r} holds a {payload['kind']!r} checkpoint without a world model")
+    model = WorldModel(cfg.model, Spaces(**payload["spaces"])).to(device)
+    model.load_state_dict(payload["model"])
+    return model.eval(), cfg
+
+
+def load_dreamer(
+    path: str | Path, device: torch.device | str = "cpu"
+) -> tuple[WorldModel, ActorCritic, DreamerTrainConfig]:
+    """World model and actor-critic (eval mode) and run config of a ``dreamer`` checkpoint."""
+    payload, cfg = load_run(path, device)
+    if payload["kind"] != "dreamer":
+        raise ValueError(f"{str(path)!r} holds a {payload['kind']!r} checkpoint, not a Dreamer agent")
+    model = WorldModel(cfg.model, Spaces(**payload["spaces"])).to(device)
+    model.load_state_dict(payload["model"])
+    agent = ActorCritic(cfg.agent, model.rssm.feature_size, model.spaces.actions).to(device)
+    agent.load_state_dict(payload["agent"])
+    return model.eval(), agent.eval(), cfg
+
+
+def load_agent(
+    path: str | Path, device: torch.device | str = "cpu", deterministic: bool = True
+) -> tuple[Callable[[NavigationEnv], Policy], object]:
+    """A policy factory ``env -> policy`` for the agent of a checkpoint (mean actions unless not
+    ``deterministic``) and the run config."""
+    payload, cfg = load_run(path, device)
+    if payload["kind"] == "dreamer":
+        model, agent, cfg = load_dreamer(path, device)
+        return (lambda env: dreamer_policy(model, agent, env, deterministic)), cfg
+    if payload["kind"] in ("ppo", "shac"):  # the same depth actor
+
+        def depth_policy(env: NavigationEnv) -> Policy:
+            actor = build_depth_actor(cfg, env)
+            actor.load_state_dict(payload["actor"])
+            return PPOPolicy(actor.eval(), env, deterministic=deterministic)
+
+        return depth_policy, cfg
+    if payload["kind"] in ("mad-ppo", "mad-shac"):  # MAD features + the target velocity
+
+        def feature_policy(env: NavigationEnv) -> Policy:
+            model = mad_world_model(payload, env)
+            actor = FeatureActor(model.rssm.feature_size, env.action_dim, cfg.agent.units, cfg.agent.layers, 0.0, None)
+            actor.load_state_dict(payload["actor"])
+            actor = actor.to(env.device).eval()
+            return LatentPolicy(model, lambda features, obs: actor({**obs, "features": features}), env, deterministic)
+
+        return feature_policy, cfg
+    raise ValueError(f"{str(path)!r} holds a {payload['kind']!r} checkpoint, not an agent")
+
+
+def mad_world_model(payload: dict, env: NavigationEnv) -> WorldModel:
+    """The MAD (trained online or frozen) of a MAD-PPO / MAD-SHAC checkpoint, in eval mode."""
+    state = payload["mad"]
+    model = WorldModel(from_dict(WorldModelConfig, state["model_config"]), spaces_of(env)).to(env.device)
+    model.load_state_dict(state["model"])
+    return model.eval()

@@ -1,0 +1,253 @@
+"""Imagination actor-critic (DreamerV3, paper section III-C.1) on a world model's features.
+
+With ``model.target=grids`` this is MAD-Dreamer, with ``model.target=depth`` the vanilla DreamerV3 baseline: the
+agent is the same. Each update starts ``starts`` imagined rollouts from the posterior after ``context`` real
+entries of distinct replay windows, rolls the prior ``horizon`` steps with actions from the actor, and trains
+
+- the critic (two-hot over symlog returns) on the lambda-returns of the imagined rewards, regularised towards a
+  slow EMA copy of itself;
+- the actor by REINFORCE: ``-log pi(a_t) sg((R_t - v_t) / max(1, S)) - eta H(pi)``, where ``S`` is an EMA of the
+  5th-95th percentile range of the returns; every step weighted by the imagined probability of still flying.
+
+Indexing: ``s_0`` is the start state, ``a_t ~ pi(s_t)``, ``s_{t+1} = prior(s_t, a_t)``; the reward and
+continuation heads read ``s_{t+1}`` (the world model predicts each entry's reward of the transition into it).
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+from torch.distributions import Independent, Normal
+
+from mad.config import check_range
+from mad.models.distributions import TwoHot
+from mad.models.networks import MLP
+from mad.models.rssm import State, stack
+from mad.models.world_model import WorldModel
+
+
+@dataclass
+class ActorCriticConfig:
+    units: int = 256  # hidden units of actor and critic
+    layers: int = 2
+    context: int = 4  # posterior-filtered replay entries before each imagined rollout
+    horizon: int = 16  # imagined steps
+    starts: int = 256  # imagined rollouts per update (each from its own replay window)
+    gamma: float = 0.997
+    lam: float = 0.95  # lambda of the lambda-returns
+    actor_lr: float = 3e-5
+    critic_lr: float = 3e-5
+    entropy: float = 3e-4  # eta: entropy bonus on the actor
+    slow_critic_mix: float = 0.02  # EMA step of the slow critic per update
+    slow_regulariser: float = 1.0  # weight of the critic's pull towards the slow critic
+    return_decay: float = 0.99  # EMA decay of the return percentiles
+    min_std: float = 0.1  # actor standard deviation range (normalised action units)
+    max_std: float = 1.0
+    grad_clip: float = 100.0
+    eps: float = 1e-5
+
+    def __post_init__(self) -> None:
+        check_range("agent.units", self.units, 1, 1 << 16)
+        check_range("agent.layers", self.layers, 0, 16)
+        check_range("agent.context", self.context, 1, 1024)
+        check_range("agent.horizon", self.horizon, 1, 1024)
+        check_range("agent.starts", self.starts, 1, 1 << 20)
+        for name in ("gamma", "lam", "slow_critic_mix", "return_decay"):
+            check_range(f"agent.{name}", getattr(self, name), 0.0, 1.0)
+        for name in ("actor_lr", "critic_lr"):
+            check_range(f"agent.{name}", getattr(self, name), 1e-8, 1.0)
+        for name in ("entropy", "slow_regulariser"):
+            check_range(f"agent.{name}", getattr(self, name), 0.0, 1e3)
+        check_range("agent.min_std", self.min_std, 1e-4, 10.0)
+        check_range("agent.max_std", self.max_std, self.min_std, 10.0)
+        check_range("agent.grad_clip", self.grad_clip, 1e-6, 1e9)
+        check_range("agent.eps", self.eps, 0.0, 1.0)
+
+
+def lambda_returns(reward: Tensor, continuation: Tensor, value: Tensor, gamma: float, lam: float) -> Tensor:
+    """Lambda-returns [B, H] of states 0..H-1 from ``reward`` / ``continuation`` [B, H] of the transitions into
+    states 1..H and ``value`` [B, H + 1] of states 0..H::
+
+        R_t = r_{t+1} + gamma c_{t+1} ((1 - lam) v_{t+1} + lam R_{t+1}),   R_H = v_H
+    """
+    returns, following = [], value[:, -1]
+    for t in reversed(range(reward.shape[1])):
+        following = reward[:, t] + gamma * continuation[:, t] * ((1 - lam) * value[:, t + 1] + lam * following)
+        returns.append(following)
+    return torch.stack(returns[::-1], 1)
+
+
+def _check_finite(name: str, loss: Tensor) -> None:
+    """Refuse a non-finite loss before it reaches the optimiser (the networks stay as they were)."""
+    if not torch.isfinite(loss):
+        raise FloatingPointError(f"non-finite {name}")
+
+
+class ReturnNormaliser(nn.Module):
+    """EMA of the 5th and 95th percentiles of the returns; :meth:`update` returns the scale ``max(1, p95 - p5)``.
+    The first batch sets the percentiles directly. Buffers, so the state is checkpointed with the module."""
+
+    def __init__(self, decay: float, floor: float = 1.0):
+        super().__init__()
+        self.decay, self.floor = decay, floor
+        self.register_buffer("low", torch.zeros(()))
+        self.register_buffer("high", torch.zeros(()))
+        self.register_buffer("seen", torch.zeros((), dtype=torch.bool))
+
+    @torch.no_grad()
+    def update(self, returns: Tensor) -> Tensor:
+        flat = returns.detach().flatten().float()
+        low, high = torch.quantile(flat, 0.05), torch.quantile(flat, 0.95)
+        keep = self.decay if bool(self.seen) else 0.0
+        self.low.mul_(keep).add_((1 - keep) * low)
+        self.high.mul_(keep).add_((1 - keep) * high)
+        self.seen.fill_(True)
+        return self.scale()
+
+    def scale(self) -> Tensor:
+        return (self.high - self.low).clamp_min(self.floor)
+
+
+def init_mean_bias(layer: nn.Linear, initial_mean: Sequence[float] | None) -> None:
+    """Start the ``tanh`` mean of the first ``len(initial_mean)`` output units at ``initial_mean`` whatever the
+    input (zero weights, bias ``atanh(mean)``; e.g. the hover action: an untrained actor then hovers instead of
+    climbing at 2 g, and explores around it). The weights still get gradients and learn."""
+    if initial_mean is not None:
+        with torch.no_grad():
+            target = torch.tensor(initial_mean, dtype=layer.bias.dtype).clamp(-0.95, 0.95)
+            layer.weight[: target.numel()] = 0.0
+            layer.bias[: target.numel()] = torch.atanh(target)
+
+
+class Actor(nn.Module):
+    """Features [..., F] -> diagonal Gaussian over normalised actions: mean ``tanh`` (inside [-1, 1]), standard
+    deviation squashed into [min_std, max_std]. Sampled actions are clipped to [-1, 1] by the caller."""
+
+    def __init__(
+        self,
+        features: int,
+        actions: int,
+        units: int,
+        layers: int,
+        min_std: float,
+        max_std: float,
+        initial_mean: Sequence[float] | None = None,
+    ):
+        super().__init__()
+        self.net = MLP(features, 2 * actions, units, layers)
+        init_mean_bias(self.net[-1], initial_mean)
+        self.min_std, self.max_std = min_std, max_std
+
+    def forward(self, feature: Tensor) -> Independent:
+        mean, std = self.net(feature).chunk(2, -1)
+        std = self.min_std + (self.max_std - self.min_std) * torch.sigmoid(std + 2.0)
+        return Independent(Normal(torch.tanh(mean), std), 1)
+
+
+class Critic(nn.Module):
+    """Features [..., F] -> two-hot logits over symlog returns; :meth:`value` is the expected return."""
+
+    def __init__(self, features: int, units: int, layers: int, bins: int = 255):
+        super().__init__()
+        self.net = MLP(features, bins, units, layers)
+        nn.init.zeros_(self.net[-1].weight)  # DreamerV3: zero-initialised output layer
+        nn.init.zeros_(self.net[-1].bias)
+        self.two_hot = TwoHot(bins)
+
+    def forward(self, feature: Tensor) -> Tensor:
+        return self.net(feature)
+
+    def value(self, feature: Tensor) -> Tensor:
+        return self.two_hot.mean(self.net(feature))
+
+    def loss(self, logits: Tensor, target: Tensor) -> Tensor:
+        return self.two_hot.loss(logits, target)
+
+
+class ActorCritic(nn.Module):
+    """Actor, critic, slow critic and return normaliser with their optimisers and the imagination update."""
+
+    def __init__(
+        self, cfg: ActorCriticConfig, features: int, actions: int, initial_mean: Sequence[float] | None = None
+    ):
+        super().__init__()
+        self.cfg = cfg
+        self.actor = Actor(features, actions, cfg.units, cfg.layers, cfg.min_std, cfg.max_std, initial_mean)
+        self.critic = Critic(features, cfg.units, cfg.layers)
+        self.slow_critic = copy.deepcopy(self.critic).requires_grad_(False)
+        self.normaliser = ReturnNormaliser(cfg.return_decay)
+        self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=cfg.actor_lr, eps=cfg.eps)
+        self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr, eps=cfg.eps)
+
+    def imagine(self, model: WorldModel, start: State) -> tuple[State, Tensor]:
+        """Prior rollout of ``horizon`` steps from ``start`` [B] (detached) with actions sampled from the actor:
+        states [B, H + 1] (``s_0`` first) and the actions [B, H] taken."""
+        state, states, actions = start, [start], []
+        for _ in range(self.cfg.horizon):
+            action = self.actor(state.feature.detach()).sample().clamp(-1.0, 1.0)
+            state = model.rssm.img_step(state, action)
+            states.append(state)
+            actions.append(action)
+        return stack(states), torch.stack(actions, 1)
+
+    def update(self, model: WorldModel, start: State) -> dict[str, Tensor]:
+        """One actor and one critic step on rollouts imagined from ``start`` [B]; the world model is not trained
+        (its parameters get no gradient from here)."""
+        cfg = self.cfg
+        with torch.no_grad():
+            states, actions = self.imagine(model, start.detach())
+            feature = states.feature  # [B, H + 1, F]
+            heads = model.decode(feature[:, 1:], ("reward", "continuation"))
+            reward = heads["reward"]
+            continuation = heads["continuation"]
+            value = self.critic.value(feature)
+            returns = lambda_returns(reward, continuation, value, cfg.gamma, cfg.lam)  # [B, H]
+            alive = torch.cat([torch.ones_like(continuation[:, :1]), continuation[:, :-1]], 1)
+            weight = torch.cumprod(cfg.gamma * alive, 1) / cfg.gamma  # w_0 = 1: probability of still flying
+            scale = self.normaliser.update(returns)
+            advantage = (returns - value[:, :-1]) / scale
+            slow_value = self.slow_critic.value(feature[:, :-1])
+
+        policy = self.actor(feature[:, :-1])
+        log_prob = policy.log_prob(actions)
+        entropy = policy.entropy()
+        actor_loss = -(weight * (log_prob * advantage + cfg.entropy * entropy)).mean()
+        _check_finite("agent/actor_loss", actor_loss)
+        self.actor_optimizer.zero_grad(set_to_none=True)
+        actor_loss.backward()
+        actor_norm = nn.utils.clip_grad_norm_(self.actor.parameters(), cfg.grad_clip)
+        self.actor_optimizer.step()
+
+        logits = self.critic(feature[:, :-1])
+        critic_loss = self.critic.loss(logits, returns) + cfg.slow_regulariser * self.critic.loss(logits, slow_value)
+        critic_loss = (weight * critic_loss).mean()
+        _check_finite("agent/critic_loss", critic_loss)
+        self.critic_optimizer.zero_grad(set_to_none=True)
+        critic_loss.backward()
+        critic_norm = nn.utils.clip_grad_norm_(self.critic.parameters(), cfg.grad_clip)
+        self.critic_optimizer.step()
+        with torch.no_grad():
+            for slow, fast in zip(self.slow_critic.parameters(), self.critic.parameters(), strict=True):
+                slow.lerp_(fast, cfg.slow_critic_mix)
+        return {
+            "agent/actor_loss": actor_loss.detach(),
+            "agent/critic_loss": critic_loss.detach(),
+            "agent/entropy": entropy.mean().detach(),
+            "agent/return": returns.mean().detach(),
+            "agent/imagined_reward": reward.mean().detach(),
+            "agent/return_scale": scale.detach(),
+            "agent/value": value.mean().detach(),
+            "agent/actor_grad_norm": actor_norm.detach(),
+            "agent/critic_grad_norm": critic_norm.detach(),
+        }
+
+    def optimizer_state(self) -> dict:
+        return {"actor": self.actor_optimizer.state_dict(), "critic": self.critic_optimizer.state_dict()}
+
+    def load_optimizer_state(self, state: dict) -> None:
+        self.actor_optimizer.load_state_dict(state["actor"])
+        self.critic_optimizer.load_state_dict(state["critic"])

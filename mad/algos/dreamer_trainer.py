@@ -1,0 +1,88 @@
+"""Online MAD-Dreamer / DreamerV3 training (``mad train --algo mad-dreamer|dreamer``).
+
+The world-model loop of :class:`~mad.algos.world_model_trainer.WorldModelTrainer` (collect, replay ratio,
+held-out reconstruction scores, atomic checkpoints, resume) with the actor as the behaviour policy and, after
+every world-model update, one actor-critic update on rollouts imagined from ``agent.starts`` distinct replay
+windows of ``agent.context`` entries (:mod:`mad.algos.dreamer`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import ClassVar
+
+import torch
+from torch import Tensor
+
+from mad.algos.collect import hover_action
+from mad.algos.dreamer import ActorCritic, ActorCriticConfig
+from mad.algos.latent_policy import LatentPolicy
+from mad.algos.world_model_trainer import WorldModelTrainConfig, WorldModelTrainer
+from mad.config import ConfigError
+from mad.envs.navigation import NavigationEnv
+from mad.envs.policies import POLICIES, Policy
+from mad.models.rssm import index
+from mad.models.world_model import WorldModel
+from mad.utils.checkpoint import load_checkpoint
+
+
+@dataclass
+class DreamerTrainConfig(WorldModelTrainConfig):
+    agent: ActorCriticConfig = field(default_factory=ActorCriticConfig)
+    behaviour: str = "actor"  # "actor" (on-policy Dreamer) or a scripted policy of mad.envs.policies
+
+    BEHAVIOURS: ClassVar[tuple[str, ...]] = ("actor", *POLICIES)
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.model.task_agnostic:
+            raise ConfigError("model.task_agnostic must be false for Dreamer (imagination needs the reward head)")
+
+
+def dreamer_policy(model: WorldModel, agent: ActorCritic, env: NavigationEnv, deterministic: bool = False):
+    """The Dreamer actor acting in ``env`` on the posterior state (:class:`~mad.algos.latent_policy.LatentPolicy`)."""
+    return LatentPolicy(model, lambda features, obs: agent.actor(features), env, deterministic)
+
+
+class DreamerTrainer(WorldModelTrainer):
+    cfg: DreamerTrainConfig
+    kind = "dreamer"
+
+    def build_agent(self) -> None:
+        features, actions = self.model.rssm.feature_size, self.spaces.actions
+        self.agent = ActorCritic(self.cfg.agent, features, actions, hover_action(self.env)).to(self.env.device)
+
+    def parameter_counts(self) -> dict[str, int]:
+        counts = {f"world_model/{k}": v for k, v in super().parameter_counts().items()}
+        for name in ("actor", "critic"):
+            counts[name] = sum(p.numel() for p in getattr(self.agent, name).parameters())
+        return counts
+
+    def behaviour_policy(self, seed: int) -> Policy:
+        if self.cfg.behaviour == "actor":
+            return dreamer_policy(self.model, self.agent, self.env)
+        return super().behaviour_policy(seed)
+
+    def payload(self) -> dict:
+        return {**super().payload(), "agent": self.agent.state_dict(), "agent_optimizer": self.agent.optimizer_state()}
+
+    def _load(self, path: Path) -> None:
+        super()._load(path)
+        payload = load_checkpoint(path, self.env.device)
+        self.agent.load_state_dict(payload["agent"])
+        self.agent.load_optimizer_state(payload["agent_optimizer"])
+
+    def update(self) -> dict[str, Tensor]:
+        metrics = super().update()
+        agent = self.cfg.agent
+        windows = self.replay.sample(agent.starts, agent.context, self.generator)
+        with torch.no_grad():
+            posterior, _ = self.model.observe(windows)
+        try:
+            metrics.update(self.agent.update(self.model, index(posterior, (slice(None), -1))))
+        except FloatingPointError as error:
+            raise FloatingPointError(
+                f"{error} at update {self.updates}; stopped, the last checkpoint in {str(self.run_dir)!r} is intact"
+            ) from error
+        return metrics

@@ -1,0 +1,160 @@
+"""MAD as the perception of PPO and SHAC (MAD-PPO / MAD-SHAC, paper section III-C): the actor reads the
+posterior state ``(h, z)`` of a task-agnostic world model, carried step to step, with gradients stopped, plus
+the target-directed velocity (which the world model never sees, per the paper's recipe).
+
+The world model either trains online alongside the policy, from a replay the rollouts fill (``checkpoint`` empty;
+updates at ``replay_ratio`` after ``prefill`` env steps), or is loaded frozen from a ``mad train-wm`` checkpoint
+(the transfer setting).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+from torch import Tensor, nn
+from torch.distributions import Independent
+
+from mad.algos.collect import ReplayWriter, normalise_action
+from mad.algos.ppo import GaussianHead
+from mad.algos.replay import ReplayConfig
+from mad.algos.world_model_trainer import build_replay, spaces_of, world_model_step
+from mad.config import ConfigError, check_range, from_dict, to_dict
+from mad.envs.navigation import NavigationEnv
+from mad.models.distributions import symlog
+from mad.models.world_model import TARGET_VELOCITY, Spaces, WorldModel, WorldModelConfig
+from mad.utils.checkpoint import load_checkpoint
+
+
+@dataclass
+class MADFeaturesConfig:
+    checkpoint: str = ""  # a world-model checkpoint to use frozen (transfer); empty: train MAD online alongside
+    model: WorldModelConfig = field(default_factory=lambda: WorldModelConfig(task_agnostic=True))
+    replay: ReplayConfig = field(default_factory=lambda: ReplayConfig(capacity=100_000))
+    prefill: int = 5_000  # env steps collected before the first world-model update
+    batch_size: int = 16
+    sequence_length: int = 32
+    replay_ratio: float = 2.0  # replayed entries trained per env step collected
+
+    def __post_init__(self) -> None:
+        check_range("mad.prefill", self.prefill, 0, 1e12)
+        check_range("mad.batch_size", self.batch_size, 1, 1 << 16)
+        check_range("mad.sequence_length", self.sequence_length, 2, 1 << 16)
+        check_range("mad.replay_ratio", self.replay_ratio, 0.0, 1e6)
+        if not self.checkpoint and not self.model.task_agnostic:
+            raise ConfigError("mad.model.task_agnostic must be true: MAD-PPO / MAD-SHAC train MAD without rewards")
+
+
+def load_frozen_world_model(path: str, spaces: Spaces, device: torch.device) -> WorldModel:
+    """The world model of a checkpoint, frozen; it must be built for the env's camera and grid."""
+    payload = load_checkpoint(path, device)
+    if "model" not in payload or "spaces" not in payload:
+        raise ValueError(f"{path!r} holds a {payload['kind']!r} checkpoint without a world model")
+    saved = Spaces(**payload["spaces"])
+    if saved != spaces:
+        raise ValueError(f"the world model in {path!r} was built for {saved}, the env has {spaces}")
+    model = WorldModel(from_dict(WorldModelConfig, payload["config"]["model"]), saved).to(device)
+    model.load_state_dict(payload["model"])
+    return model.eval().requires_grad_(False)
+
+
+class MADFeatures:
+    """Posterior features [n_envs, F] of the env's observations, and (when training) the world model's replay
+    and updates. Use: :meth:`start` after ``env.reset``, :meth:`observe` before choosing actions, :meth:`record`
+    after every ``env.step``, :meth:`train` when the caller wants due updates run."""
+
+    def __init__(self, cfg: MADFeaturesConfig, env: NavigationEnv, seed: int, run_dir: Path):
+        self.cfg, self.env, self.run_dir = cfg, env, run_dir
+        spaces = spaces_of(env)
+        self.trainable = not cfg.checkpoint
+        if self.trainable:
+            self.model = WorldModel(cfg.model, spaces).to(env.device)
+            self.optimizer = torch.optim.Adam(self.model.parameters(), lr=cfg.model.lr, eps=cfg.model.eps)
+            self.replay = build_replay(cfg.replay.capacity, env, spaces)
+            self.writer = ReplayWriter(env, self.replay)
+        else:
+            self.model = load_frozen_world_model(cfg.checkpoint, spaces, env.device)
+        self.generator = torch.Generator().manual_seed(seed + 11)
+        self.collected = 0  # env steps recorded
+        self.updates = 0
+        self.state = self.model.rssm.initial(env.n_envs, env.device)
+        self.action = torch.zeros(env.n_envs, env.action_dim, device=env.device)  # previous, normalised
+        self.is_first = torch.ones(env.n_envs, dtype=torch.bool, device=env.device)
+
+    @property
+    def size(self) -> int:
+        return self.model.rssm.feature_size
+
+    def start(self, obs: dict[str, Tensor]) -> None:
+        self.is_first = torch.ones_like(self.is_first)
+        if self.trainable:
+            self.writer.start(obs)
+
+    @torch.no_grad()
+    def observe(self, obs: dict[str, Tensor]) -> Tensor:
+        """Advance the posterior with ``obs`` (resetting where an episode starts): features [n_envs, F]."""
+        embed = self.model.encode(obs["depth"].detach(), obs["proprioception"].detach())
+        self.state, _ = self.model.rssm.obs_step(self.state, self.action, embed, self.is_first)
+        return self.state.feature
+
+    def record(self, action: Tensor, obs: dict[str, Tensor], reward: Tensor, terminated: Tensor, info: dict) -> None:
+        """One ``env.step(action)`` (m/s^2) that returned ``obs, reward, terminated, truncated, info``."""
+        with torch.no_grad():
+            self.action = normalise_action(self.env, action.detach())
+        self.is_first = torch.zeros_like(self.is_first)
+        if "episode" in info:
+            self.is_first[info["episode"]["env_ids"]] = True
+        if self.trainable:
+            self.writer.record(action, obs, reward, terminated, info)
+        self.collected += self.env.n_envs
+
+    def train(self) -> list[dict[str, Tensor]]:
+        """Run the world-model updates due at the replay ratio (none when frozen); their metrics."""
+        if not self.trainable:
+            return []
+        cfg = self.cfg
+        trained = cfg.replay_ratio * max(0, self.collected - cfg.prefill)
+        due = math.floor(trained / (cfg.batch_size * cfg.sequence_length)) - self.updates
+        metrics = []
+        for _ in range(max(0, due)):
+            batch = self.replay.sample(cfg.batch_size, cfg.sequence_length, self.generator)
+            where = f"world-model update {self.updates}"
+            metrics.append(world_model_step(self.model, self.optimizer, batch, where, self.run_dir))
+            self.updates += 1
+        return metrics
+
+    # ------------------------------------------------------------------------------------------ checkpoints
+    def state_dict(self) -> dict:
+        out = {
+            "model": self.model.state_dict(),
+            "model_config": to_dict(self.model.cfg),
+            "collected": self.collected,
+            "updates": self.updates,
+        }
+        if self.trainable:
+            out["optimizer"] = self.optimizer.state_dict()
+            out["generator"] = self.generator.get_state()
+        return out
+
+    def load_state_dict(self, state: dict) -> None:
+        self.model.load_state_dict(state["model"])
+        self.collected, self.updates = int(state["collected"]), int(state["updates"])
+        if self.trainable:
+            self.optimizer.load_state_dict(state["optimizer"])
+            self.generator.set_state(state["generator"])
+
+
+class FeatureActor(nn.Module):
+    """MAD features [..., F] (gradient stopped) and the target-directed velocity of the proprioception ->
+    Gaussian over normalised actions (:class:`~mad.algos.ppo.GaussianHead`); reads ``obs["features"]`` and
+    ``obs["proprioception"]``, so it drops in for the depth actor."""
+
+    def __init__(self, features: int, actions: int, units: int, layers: int, init_log_std: float, initial_mean):
+        super().__init__()
+        self.head = GaussianHead(features + 3, actions, units, layers, init_log_std, initial_mean)
+
+    def forward(self, obs: dict[str, Tensor]) -> Independent:
+        target_velocity = symlog(obs["proprioception"][..., TARGET_VELOCITY])
+        return self.head(torch.cat([obs["features"].detach(), target_velocity], -1))

@@ -1,0 +1,166 @@
+"""The loop shared by the replay-free learners (PPO, SHAC): iterate, log, checkpoint, stop on time or steps.
+
+A subclass builds its networks and optimisers, names them in :meth:`OnPolicyTrainer.modules` /
+:meth:`OnPolicyTrainer.optimizers` (so checkpoints and resume cover them) and implements
+:meth:`OnPolicyTrainer.iteration` (collect some env steps, update, return metrics). Checkpoints are written
+atomically every ``checkpoint_minutes`` and at the end; ``--resume`` continues with fresh episodes.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+from torch import Tensor, nn
+from tqdm import tqdm
+
+from mad.algos.run import CHECKPOINT, EpisodeStats, prepare_run_dir, progress_postfix
+from mad.config import check_range, to_dict
+from mad.envs.navigation import NavigationConfig, NavigationEnv
+from mad.utils.checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
+from mad.utils.metrics import MetricLogger
+
+
+@dataclass
+class OnPolicyTrainConfig:
+    env: NavigationConfig = field(default_factory=lambda: NavigationConfig(n_envs=64))
+    seed: int = 0
+    env_steps: int = 1_000_000
+    checkpoint_minutes: float = 10.0
+    time_limit_minutes: float = 0.0  # stop (checkpoint) after this much wall time; 0: no limit
+    log_every: int = 1  # iterations between metric records
+    tensorboard: bool = True
+
+    def __post_init__(self) -> None:
+        check_range("seed", self.seed, 0, 2**62)
+        check_range("env_steps", self.env_steps, 1, 1e12)
+        check_range("checkpoint_minutes", self.checkpoint_minutes, 0.0, 1e6)
+        check_range("time_limit_minutes", self.time_limit_minutes, 0.0, 1e6)
+        check_range("log_every", self.log_every, 1, 1e9)
+
+
+def check_finite(metrics: dict[str, Tensor], updates: int, run_dir: Path) -> None:
+    """Stop with a clear message at the first non-finite metric (the last checkpoint stays as it was)."""
+    for name, value in metrics.items():
+        if not torch.isfinite(value).all():
+            raise FloatingPointError(
+                f"non-finite {name} at update {updates}; stopped, the last checkpoint in {str(run_dir)!r} is intact"
+            )
+
+
+def parameter_count(module: nn.Module) -> int:
+    return sum(p.numel() for p in module.parameters())
+
+
+class OnPolicyTrainer:
+    kind = "on_policy"  # checkpoint kind
+
+    def __init__(self, cfg: OnPolicyTrainConfig, run_dir: str | Path, resume: bool = False):
+        self.cfg, self.run_dir = cfg, Path(run_dir)
+        checkpoint_path = prepare_run_dir(run_dir, cfg, resume)
+        torch.manual_seed(cfg.seed)
+        self.env = NavigationEnv(cfg.env)
+        self.build()
+        self.env_steps, self.updates, self.train_seconds = 0, 0, 0.0
+        if resume:
+            self._load(checkpoint_path)
+        self.obs = self.env.reset()
+        self.after_reset(self.obs)
+        self.stats = EpisodeStats()
+        self.logger = MetricLogger(self.run_dir, tensorboard=cfg.tensorboard)
+
+    # ------------------------------------------------------------------------------------ subclass hooks
+    def build(self) -> None:
+        """Create the networks and optimisers (runs before a checkpoint is resumed)."""
+        raise NotImplementedError
+
+    def modules(self) -> dict[str, nn.Module]:
+        raise NotImplementedError
+
+    def optimizers(self) -> dict[str, torch.optim.Optimizer]:
+        raise NotImplementedError
+
+    def iteration(self) -> dict[str, Tensor]:
+        """Collect env steps (counting them in ``env_steps``), update once, return the metrics."""
+        raise NotImplementedError
+
+    def parameter_counts(self) -> dict[str, int]:
+        return {name: parameter_count(module) for name, module in self.modules().items() if parameter_count(module)}
+
+    # Perception hooks (MAD-PPO / MAD-SHAC add the world model's features here; the defaults pass obs through).
+    def after_reset(self, obs: dict[str, Tensor]) -> None:
+        """Called with the first observation after ``env.reset``."""
+
+    def observe(self, obs: dict[str, Tensor]) -> dict[str, Tensor]:
+        """What the actor reads: the observation, plus whatever the perception adds."""
+        return obs
+
+    def after_step(
+        self, action: Tensor, obs: dict[str, Tensor], reward: Tensor, terminated: Tensor, info: dict
+    ) -> None:
+        """Called after every ``env.step(action)`` (m/s^2) with what it returned."""
+
+    # ------------------------------------------------------------------------------------------ checkpoints
+    def payload(self) -> dict:
+        return {
+            "kind": self.kind,
+            "config": to_dict(self.cfg),
+            **{name: module.state_dict() for name, module in self.modules().items()},
+            "optimizers": {name: optimizer.state_dict() for name, optimizer in self.optimizers().items()},
+            "env_steps": self.env_steps,
+            "updates": self.updates,
+            "train_seconds": self.train_seconds,
+            "rng": rng_state(),
+        }
+
+    def save(self) -> Path:
+        return save_checkpoint(self.run_dir / CHECKPOINT, self.payload())
+
+    def _load(self, path: Path) -> None:
+        payload = load_checkpoint(path, self.env.device)
+        for name, module in self.modules().items():
+            module.load_state_dict(payload[name])
+        for name, optimizer in self.optimizers().items():
+            optimizer.load_state_dict(payload["optimizers"][name])
+        self.env_steps, self.updates = int(payload["env_steps"]), int(payload["updates"])
+        self.train_seconds = float(payload["train_seconds"])
+        set_rng_state(payload["rng"])
+
+    # --------------------------------------------------------------------------------------------- training
+    def train(self, progress: bool | None = None) -> dict[str, float]:
+        """Run until ``env_steps`` (or the time limit); returns the last logged record."""
+        cfg = self.cfg
+        bar = tqdm(total=cfg.env_steps, initial=self.env_steps, unit="step", disable=progress is False)
+        started, started_steps, started_updates = time.monotonic(), self.env_steps, self.updates
+        seconds_before, last_checkpoint = self.train_seconds, time.monotonic()
+        deadline = started + 60.0 * cfg.time_limit_minutes if cfg.time_limit_minutes else math.inf
+        logged: dict[str, float] = {}
+        try:
+            while self.env_steps < cfg.env_steps and time.monotonic() < deadline:
+                before = self.env_steps
+                metrics = self.iteration()
+                self.updates += 1
+                check_finite(metrics, self.updates, self.run_dir)
+                bar.update(self.env_steps - before)
+                if self.updates % cfg.log_every == 0:
+                    elapsed = time.monotonic() - started
+                    metrics.update(self.stats.pop())
+                    metrics["env_steps_per_s"] = (self.env_steps - started_steps) / elapsed
+                    metrics["updates_per_s"] = (self.updates - started_updates) / elapsed
+                    metrics["updates"] = self.updates
+                    metrics["train_minutes"] = (seconds_before + elapsed) / 60.0
+                    logged = self.logger.log(self.env_steps, metrics)
+                    bar.set_postfix(progress_postfix(logged, self.updates))
+                if time.monotonic() - last_checkpoint >= 60.0 * cfg.checkpoint_minutes:
+                    self.train_seconds = seconds_before + time.monotonic() - started
+                    self.save()
+                    last_checkpoint = time.monotonic()
+            self.train_seconds = seconds_before + time.monotonic() - started
+            self.save()
+        finally:
+            bar.close()
+            self.logger.close()
+        return logged

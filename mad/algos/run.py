@@ -1,0 +1,62 @@
+"""Run-directory plumbing shared by every trainer: the folder checks, the saved config, the file names, episode
+statistics and the progress-bar summary."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+from torch import Tensor
+
+from mad.config import save_config
+
+CHECKPOINT = "checkpoint.pt"
+REPLAY = "replay.pt"
+CONFIG = "config.yaml"
+EPISODE_KEYS = ("return", "success", "collision", "time_out", "out_of_arena", "mean_speed", "peak_speed", "length")
+
+
+def prepare_run_dir(run_dir: str | Path, cfg, resume: bool) -> Path:
+    """Create ``run_dir`` and write the resolved config beside the run; returns the checkpoint path. A new run
+    refuses a folder that holds one; ``resume`` needs its checkpoint."""
+    run_dir = Path(run_dir)
+    checkpoint = run_dir / CHECKPOINT
+    if resume and not checkpoint.is_file():
+        raise FileNotFoundError(f"--resume: no checkpoint at {str(checkpoint)!r}")
+    if not resume and checkpoint.is_file():
+        raise ValueError(f"{str(run_dir)!r} already holds a run; pass --resume or choose another --run-dir")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    save_config(cfg, run_dir / CONFIG)
+    return checkpoint
+
+
+class EpisodeStats:
+    """Accumulates the env's finished-episode records (``info["episode"]``) until :meth:`pop` averages them."""
+
+    def __init__(self) -> None:
+        self._episodes: list[dict[str, Tensor]] = []
+
+    def add(self, info: dict) -> None:
+        if "episode" in info:
+            self._episodes.append(info["episode"])
+
+    def pop(self) -> dict[str, float]:
+        """Means over the episodes finished since the last call (empty if none)."""
+        if not self._episodes:
+            return {}
+        merged = {key: torch.cat([e[key].float() for e in self._episodes]) for key in EPISODE_KEYS}
+        self._episodes = []
+        out = {f"episode/{key}": float(value.mean()) for key, value in merged.items()}
+        out["episode/count"] = float(merged["return"].numel())
+        return out
+
+
+def progress_postfix(logged: dict[str, float], updates: int) -> dict[str, str]:
+    """The tqdm postfix: loss and updates, plus success rate and return once episodes have ended."""
+    postfix = {"updates": str(updates)}
+    if "loss/total" in logged:
+        postfix["loss"] = f"{logged['loss/total']:.3g}"
+    if "episode/success" in logged:
+        postfix["success"] = f"{logged['episode/success']:.2f}"
+        postfix["return"] = f"{logged['episode/return']:.1f}"
+    return postfix

@@ -1,0 +1,7 @@
+# DreamerV3 baseline on 2 CPU cores: the cpu MAD-Dreamer reconstructing depth instead of the maps.
+extends: mad-dreamer/cpu
+env:
+  grid_maps: false
+model:
+  target: depth
+  depth_decoder: "off"

@@ -1,0 +1,71 @@
+"""Scoring a policy on navigation episodes (``mad eval``): success, collision, time-out rates, speeds, paths.
+
+Every env flies exactly one episode (``n_envs = episodes``): counting the first ``N`` episodes to end would
+over-sample the short ones (early collisions). Envs whose episode has ended keep stepping until all are done,
+but nothing after their first episode is counted.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+
+import torch
+from tqdm import tqdm
+
+from mad.envs.navigation import NavigationConfig, NavigationEnv
+from mad.envs.policies import Policy
+
+OUTCOMES = ("success", "collision", "time_out", "out_of_arena")
+
+
+def evaluate_policy(
+    env_cfg: NavigationConfig,
+    policy: Callable[[NavigationEnv], Policy],
+    episodes: int,
+    progress: bool | None = None,
+) -> dict[str, float]:
+    """Fly ``episodes`` episodes (one per env, seed ``env_cfg.seed``) with the policy built by ``policy(env)``.
+
+    Returns the rates of each outcome (they sum to 1), the mean episode return and reward per step (returns
+    favour long episodes: a success ends one early), mean and peak speed (m/s; peak =
+    the largest over all episodes, mean of the per-episode peaks as ``peak_speed_mean``), path length (m) and
+    episode time (s) over all episodes, and completion time (s) of the successful ones (NaN if none)."""
+    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
+        raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
+    env = NavigationEnv(dataclasses.replace(env_cfg, n_envs=episodes))
+    act = policy(env)
+    obs = env.reset()
+    is_first = torch.ones(episodes, dtype=torch.bool, device=env.device)
+    counted = torch.zeros(episodes, dtype=torch.bool, device=env.device)
+    records: dict[str, torch.Tensor] = {}
+    limit = env.max_episode_steps + 1
+    with torch.no_grad():
+        for _ in tqdm(range(limit), desc="eval", unit="step", disable=(None if progress is None else not progress)):
+            obs, _, terminated, truncated, info = env.step(act({**obs, "is_first": is_first}))
+            is_first = terminated | truncated
+            if "episode" in info:
+                episode = info["episode"]
+                fresh = ~counted[episode["env_ids"]]
+                ids = episode["env_ids"][fresh]
+                for key, value in episode.items():
+                    if key != "env_ids":
+                        records.setdefault(key, torch.zeros(episodes, device=env.device, dtype=torch.float32))
+                        records[key][ids] = value[fresh].float()
+                counted[ids] = True
+            if counted.all():
+                break
+    if not counted.all():
+        raise RuntimeError(f"{int((~counted).sum())} episodes did not end within {limit} steps (episode_time)")
+    success = records["success"].bool()
+    out = {"episodes": float(episodes)}
+    out.update({f"{name}_rate": float(records[name].mean()) for name in OUTCOMES})
+    out["return"] = float(records["return"].mean())
+    out["reward_per_step"] = float((records["return"] / records["length"].clamp_min(1)).mean())
+    out["mean_speed"] = float(records["mean_speed"].mean())
+    out["peak_speed"] = float(records["peak_speed"].max())
+    out["peak_speed_mean"] = float(records["peak_speed"].mean())
+    out["path_length"] = float(records["path_length"].mean())
+    out["episode_time"] = float(records["time"].mean())
+    out["completion_time"] = float(records["time"][success].mean()) if success.any() else float("nan")
+    return out

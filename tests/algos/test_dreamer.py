@@ -1,0 +1,153 @@
+"""Dreamer: lambda-returns and return normalisation against hand computation, the actor's bounds, the agent's
+update, training, resume, NaN stop, and learning a trivial task."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from mad.algos.checkpoints import load_agent, load_dreamer, load_world_model
+from mad.algos.collect import hover_action
+from mad.algos.dreamer import Actor, ReturnNormaliser, lambda_returns
+from mad.algos.dreamer_trainer import DreamerTrainConfig, DreamerTrainer
+from mad.algos.run import CHECKPOINT
+from mad.cli import main
+from mad.config import ConfigError, load_config
+from mad.eval.agent_eval import evaluate_policy
+from mad.utils.checkpoint import load_checkpoint
+
+SHORT = ["env_steps=320", "eval_every=100000", "replay_ratio=4"]
+
+
+def _config(algo="mad-dreamer", *overrides):
+    return load_config(DreamerTrainConfig, f"{algo}/tiny", [*SHORT, *overrides])
+
+
+def test_lambda_returns_by_hand():
+    reward = torch.tensor([[1.0, 2.0]])
+    continuation = torch.tensor([[1.0, 0.5]])
+    value = torch.tensor([[0.5, 1.0, 3.0]])
+    # R_1 = 2 + 0.9 * 0.5 * (0.2 * 3 + 0.8 * 3) = 3.35;  R_0 = 1 + 0.9 * (0.2 * 1 + 0.8 * 3.35) = 3.592
+    returns = lambda_returns(reward, continuation, value, gamma=0.9, lam=0.8)
+    assert torch.allclose(returns, torch.tensor([[3.592, 3.35]]))
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(1, 6), st.floats(0.5, 1.0), st.integers(0, 10_000))
+def test_lambda_returns_limits(horizon, gamma, seed):
+    """lam = 0 is the one-step TD target; lam = 1 the discounted reward sum bootstrapped with the last value."""
+    g = torch.Generator().manual_seed(seed)
+    reward = torch.randn(3, horizon, generator=g)
+    continuation = (torch.rand(3, horizon, generator=g) > 0.3).float()
+    value = torch.randn(3, horizon + 1, generator=g)
+    td = lambda_returns(reward, continuation, value, gamma, 0.0)
+    assert torch.allclose(td, reward + gamma * continuation * value[:, 1:], atol=1e-5)
+    monte_carlo = lambda_returns(reward, continuation, value, gamma, 1.0)
+    for t in range(horizon):
+        total, discount = torch.zeros(3), torch.ones(3)
+        for k in range(t, horizon):
+            total = total + discount * reward[:, k]
+            discount = discount * gamma * continuation[:, k]
+        assert torch.allclose(monte_carlo[:, t], total + discount * value[:, -1], atol=1e-4)
+
+
+def test_return_normaliser_percentiles_ema_and_floor():
+    normaliser = ReturnNormaliser(decay=0.99)
+    returns = torch.linspace(0.0, 100.0, 101)  # percentiles 5 and 95 are exactly 5 and 95
+    assert torch.isclose(normaliser.update(returns), torch.tensor(90.0))
+    # second batch: percentiles 15 and 195 -> EMA 0.99 * (5, 95) + 0.01 * (15, 195)
+    scale = normaliser.update(2 * returns + 5)
+    assert torch.isclose(normaliser.low, torch.tensor(5.1)) and torch.isclose(normaliser.high, torch.tensor(96.0))
+    assert torch.isclose(scale, torch.tensor(90.9))
+    flat = ReturnNormaliser(decay=0.99)
+    assert flat.update(torch.full((50,), 3.0)) == 1.0  # a range below 1 is floored at 1: no amplification
+
+
+@settings(max_examples=20, deadline=None)
+@given(st.integers(0, 10_000), st.floats(0.01, 100.0))
+def test_actor_mean_and_std_stay_in_bounds(seed, scale):
+    torch.manual_seed(seed)
+    actor = Actor(8, 3, 16, 1, min_std=0.1, max_std=1.0)
+    policy = actor(scale * torch.randn(64, 8))
+    assert policy.mean.abs().max() <= 1.0
+    std = policy.base_dist.scale
+    assert std.min() >= 0.1 - 1e-6 and std.max() <= 1.0 + 1e-6
+
+
+def test_task_agnostic_model_is_rejected():
+    with pytest.raises(ConfigError, match="task_agnostic"):
+        _config("mad-dreamer", "model.task_agnostic=true")
+
+
+@pytest.mark.parametrize("algo", ["mad-dreamer", "dreamer"])
+def test_train_checkpoint_and_eval(tmp_path, algo):
+    """Both variants train end to end; the checkpoint loads as a world model and as an agent that flies."""
+    trainer = DreamerTrainer(_config(algo), tmp_path / "run")
+    trainer.train(progress=False)
+    assert trainer.updates > 0 and trainer.env_steps >= 320
+    records = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    logged = set().union(*records)
+    assert {"agent/actor_loss", "agent/critic_loss", "agent/entropy", "loss/total", "env_steps_per_s"} <= logged
+    model, _ = load_world_model(tmp_path / "run" / CHECKPOINT)
+    assert (model.cfg.target == "grids") == (algo == "mad-dreamer")
+    policy, cfg = load_agent(tmp_path / "run" / CHECKPOINT)
+    scores = evaluate_policy(cfg.env, policy, episodes=3)
+    rates = [scores[f"{k}_rate"] for k in ("success", "collision", "time_out", "out_of_arena")]
+    assert abs(sum(rates) - 1.0) < 1e-6
+
+
+def test_resume_continues_counters_and_optimisers(tmp_path):
+    run = tmp_path / "run"
+    first = DreamerTrainer(_config(), run)
+    first.train(progress=False)
+    saved = load_checkpoint(run / CHECKPOINT)
+    resumed = DreamerTrainer(_config("mad-dreamer", "env_steps=480"), run, resume=True)
+    assert (resumed.env_steps, resumed.updates) == (first.env_steps, first.updates)
+    for name in ("actor", "critic"):
+        state = getattr(resumed.agent, f"{name}_optimizer").state_dict()["state"]
+        expected = saved["agent_optimizer"][name]["state"]
+        assert state.keys() == expected.keys()
+        assert all(torch.equal(state[k]["exp_avg"], expected[k]["exp_avg"]) for k in state)
+    for key, value in resumed.agent.state_dict().items():
+        assert torch.equal(value, saved["agent"][key])
+    resumed.train(progress=False)
+    assert resumed.env_steps >= 480 and resumed.updates > first.updates
+
+
+def test_nan_agent_loss_stops_with_intact_checkpoint(tmp_path):
+    run = tmp_path / "run"
+    trainer = DreamerTrainer(_config(), run)
+    trainer.train(progress=False)
+    before = load_checkpoint(run / CHECKPOINT)
+    with torch.no_grad():
+        trainer.agent.critic.net[-1].weight.fill_(float("nan"))
+    trainer.cfg.env_steps = trainer.env_steps + 200
+    with pytest.raises(FloatingPointError, match="non-finite agent/"):
+        trainer.train(progress=False)
+    after = load_checkpoint(run / CHECKPOINT)
+    assert after["updates"] == before["updates"]
+    _, agent, _ = load_dreamer(run / CHECKPOINT)
+    assert all(torch.isfinite(p).all() for p in agent.parameters())
+
+
+def test_cli_train_then_eval(tmp_path, capsys):
+    run = str(tmp_path / "run")
+    assert main(["train", "--algo", "mad-dreamer", "--preset", "tiny", "--run-dir", run, *SHORT]) == 0
+    capsys.readouterr()
+    plot = tmp_path / "traj.png"
+    code = main(["eval", f"{run}/{CHECKPOINT}", "--episodes", "2", "--scene", "forest", "--plot", str(plot)])
+    assert code == 0 and plot.stat().st_size > 0
+    scores = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert scores["scene"] == "forest" and scores["episodes"] == 2
+
+
+def test_untrained_actor_starts_at_hover(tmp_path):
+    trainer = DreamerTrainer(_config(), tmp_path / "run")
+    feature = torch.randn(256, trainer.model.rssm.feature_size)
+    mean = trainer.agent.actor(feature).mean.mean(0)
+    hover = torch.tensor(hover_action(trainer.env))
+    assert (mean - hover).abs().max() < 0.25, (mean, hover)

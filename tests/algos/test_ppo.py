@@ -1,0 +1,130 @@
+"""PPO: GAE and the clipped loss against hand computation, the running normaliser, training, resume, NaN stop."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import pytest
+import torch
+
+from mad.algos.checkpoints import load_agent
+from mad.algos.ppo import RunningMeanStd, clipped_policy_loss, gae
+from mad.algos.ppo_trainer import PPOPolicy, PPOTrainConfig, PPOTrainer
+from mad.algos.run import CHECKPOINT
+from mad.cli import main
+from mad.config import load_config
+from mad.eval.agent_eval import evaluate_policy
+from mad.utils.checkpoint import load_checkpoint
+
+
+def _config(*overrides):
+    return load_config(PPOTrainConfig, "ppo/tiny", list(overrides))
+
+
+def test_gae_by_hand():
+    """Three steps of one env: a truncation after step 0 (bootstrap from its final value, no accumulation across
+    it), then a termination at step 2 (no bootstrap)."""
+    reward = torch.tensor([[1.0], [2.0], [3.0]])
+    value = torch.tensor([[0.5], [1.0], [2.0]])
+    next_value = torch.tensor([[4.0], [2.0], [9.0]])  # 4: the truncated episode's final observation
+    terminated = torch.tensor([[False], [False], [True]])
+    done = torch.tensor([[True], [False], [True]])
+    gamma, lam = 0.9, 0.8
+    advantage, returns = gae(reward, value, next_value, terminated, done, gamma, lam)
+    delta2 = 3.0 - 2.0  # terminated: no bootstrap
+    delta1 = 2.0 + 0.9 * 2.0 - 1.0
+    delta0 = 1.0 + 0.9 * 4.0 - 0.5
+    expected = torch.tensor([[delta0], [delta1 + gamma * lam * delta2], [delta2]])
+    assert torch.allclose(advantage, expected)
+    assert torch.allclose(returns, expected + value)
+
+
+def test_clipped_policy_loss_by_hand():
+    old = torch.zeros(4)
+    log_prob = torch.log(torch.tensor([1.5, 0.5, 1.1, 0.7]))
+    advantage = torch.tensor([2.0, 2.0, -1.0, -1.0])
+    # ratios 1.5 / 0.5 / 1.1 / 0.7 with clip 0.2: min(r A, clip(r) A) = 2.4, 1.0, -1.1, -0.8
+    loss = clipped_policy_loss(log_prob, old, advantage, 0.2)
+    assert torch.isclose(loss, -torch.tensor([2.4, 1.0, -1.1, -0.8]).mean())
+
+
+def test_running_mean_std_matches_the_whole_data():
+    g = torch.Generator().manual_seed(0)
+    data = [torch.randn(n, generator=g) * 3 + 2 for n in (5, 50, 7)]
+    stats = RunningMeanStd(eps=0.0)
+    for chunk in data:
+        stats.update(chunk)
+    everything = torch.cat(data)
+    assert torch.isclose(stats.mean, everything.mean(), atol=1e-5)
+    assert torch.isclose(stats.var, everything.var(unbiased=False), atol=1e-4)
+    x = torch.randn(9, generator=g)
+    assert torch.allclose(stats.denormalise(stats.normalise(x)), x, atol=1e-5)
+
+
+def test_train_checkpoint_resume_and_eval(tmp_path):
+    run = tmp_path / "run"
+    first = PPOTrainer(_config(), run)
+    first.train(progress=False)
+    assert first.updates == 8 and first.env_steps == 1024
+    records = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    assert {"loss/policy", "loss/value", "agent/entropy", "agent/approx_kl", "env_steps_per_s"} <= set(records[-1])
+    saved = load_checkpoint(run / CHECKPOINT)
+    resumed = PPOTrainer(_config("env_steps=1536"), run, resume=True)
+    assert (resumed.env_steps, resumed.updates) == (1024, 8)
+    state = resumed.optimizer.state_dict()["state"]
+    assert all(torch.equal(state[k]["exp_avg"], saved["optimizers"]["adam"]["state"][k]["exp_avg"]) for k in state)
+    resumed.train(progress=False)
+    assert (resumed.env_steps, resumed.updates) == (1536, 12)
+    policy, cfg = load_agent(run / CHECKPOINT)
+    scores = evaluate_policy(cfg.env, policy, episodes=3)
+    assert scores["episodes"] == 3
+
+
+def test_nan_stops_with_intact_checkpoint(tmp_path):
+    run = tmp_path / "run"
+    trainer = PPOTrainer(_config(), run)
+    trainer.train(progress=False)
+    with torch.no_grad():
+        trainer.critic.net[-1].weight.fill_(float("nan"))
+    trainer.cfg.env_steps = trainer.env_steps + 256
+    with pytest.raises(FloatingPointError, match="non-finite"):
+        trainer.train(progress=False)
+    assert load_checkpoint(run / CHECKPOINT)["updates"] == 8
+
+
+def test_cli_train_ppo(tmp_path, capsys):
+    run = str(tmp_path / "run")
+    assert main(["train", "--algo", "ppo", "--preset", "tiny", "--run-dir", run, "env_steps=256"]) == 0
+    lines = [json.loads(line) for line in capsys.readouterr().out.splitlines() if line.startswith("{")]
+    assert lines[0]["parameters"]["actor"] > 0 and lines[-1]["env_steps"] == 256
+
+
+TRIVIAL = [  # no obstacles, the target 4 m ahead, 2 m/s desired speed, 5 s episodes
+    "env.scene.n_obstacles=0",
+    "env.scene.length=4",
+    "env.max_speed=[2.0,2.0]",
+    "env.episode_time=5",
+    # The jerk penalty (0.005 |u - thrust|^2) of noisy exploration outweighs the survival bonus, so that early
+    # on, crashing pays best; off here, so that the trivial task stays trivial.
+    "env.reward.jerk=0",
+]
+
+
+def test_ppo_learns_to_reach_a_near_target(tmp_path):
+    """A trivial task in well under a minute: the untrained policy hovers until the time-out; after training,
+    the mean-action policy reaches the target in most held-out episodes and earns more reward per step."""
+    overrides = ["env.n_envs=32", "env_steps=49152", "agent.lr=0.001", "agent.init_log_std=-1.0"]
+    cfg = _config(*TRIVIAL, *overrides)
+    trainer = PPOTrainer(cfg, tmp_path / "run")
+    evaluation = dataclasses.replace(cfg.env, seed=999)
+
+    def policy(env):
+        return PPOPolicy(trainer.actor, env, deterministic=True)
+
+    before = evaluate_policy(evaluation, policy, episodes=16)
+    trainer.train(progress=False)
+    after = evaluate_policy(evaluation, policy, episodes=16)
+    assert before["success_rate"] == 0.0
+    assert after["success_rate"] >= 0.5, after
+    assert after["reward_per_step"] > before["reward_per_step"] + 0.1, (before, after)
