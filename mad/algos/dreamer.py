@@ -185,11 +185,13 @@ class ActorCritic(nn.Module):
 
     def imagine(self, model: WorldModel, start: State) -> tuple[State, Tensor]:
         """Prior rollout of ``horizon`` steps from ``start`` [B] (detached) with actions sampled from the actor:
-        states [B, H + 1] (``s_0`` first) and the actions [B, H] taken."""
+        states [B, H + 1] (``s_0`` first) and the sampled actions [B, H]. The model steps with the samples clipped
+        to [-1, 1], as the env does; the samples themselves are returned, so REINFORCE scores them under the
+        actor's own density (clipping belongs to the environment)."""
         state, states, actions = start, [start], []
         for _ in range(self.cfg.horizon):
-            action = self.actor(state.feature.detach()).sample().clamp(-1.0, 1.0)
-            state = model.rssm.img_step(state, action)
+            action = self.actor(state.feature.detach()).sample()
+            state = model.rssm.img_step(state, action.clamp(-1.0, 1.0))
             states.append(state)
             actions.append(action)
         return stack(states), torch.stack(actions, 1)
