@@ -40,14 +40,28 @@ def load_run(path: str | Path, device: torch.device | str = "cpu") -> tuple[dict
     return payload, from_dict(CONFIGS[kind], payload["config"])
 
 
-def load_world_model(path: str | Path, device: torch.device | str = "cpu") -> tuple[WorldModel, WorldModelTrainConfig]:
-    """The world model (eval mode) and run config of a ``world_model`` or agent checkpoint."""
-    payload, cfg = load_run(path, device)
+def _world_model(payload: dict, cfg, path: str | Path, device: torch.device | str) -> WorldModel:
+    """The world model (eval mode) of a loaded trainer payload."""
     if "model" not in payload:
         raise ValueError(f"{str(path)!r} holds a {payload['kind']!r} checkpoint without a world model")
     model = WorldModel(cfg.model, Spaces(**payload["spaces"])).to(device)
     model.load_state_dict(payload["model"])
-    return model.eval(), cfg
+    return model.eval()
+
+
+def _dreamer(payload: dict, cfg, path: str | Path, device: torch.device | str) -> tuple[WorldModel, ActorCritic]:
+    if payload["kind"] != "dreamer":
+        raise ValueError(f"{str(path)!r} holds a {payload['kind']!r} checkpoint, not a Dreamer agent")
+    model = _world_model(payload, cfg, path, device)
+    agent = ActorCritic(cfg.agent, model.rssm.feature_size, model.spaces.actions).to(device)
+    agent.load_state_dict(payload["agent"])
+    return model, agent.eval()
+
+
+def load_world_model(path: str | Path, device: torch.device | str = "cpu") -> tuple[WorldModel, WorldModelTrainConfig]:
+    """The world model (eval mode) and run config of a ``world_model`` or agent checkpoint."""
+    payload, cfg = load_run(path, device)
+    return _world_model(payload, cfg, path, device), cfg
 
 
 def load_dreamer(
@@ -55,13 +69,7 @@ def load_dreamer(
 ) -> tuple[WorldModel, ActorCritic, DreamerTrainConfig]:
     """World model and actor-critic (eval mode) and run config of a ``dreamer`` checkpoint."""
     payload, cfg = load_run(path, device)
-    if payload["kind"] != "dreamer":
-        raise ValueError(f"{str(path)!r} holds a {payload['kind']!r} checkpoint, not a Dreamer agent")
-    model = WorldModel(cfg.model, Spaces(**payload["spaces"])).to(device)
-    model.load_state_dict(payload["model"])
-    agent = ActorCritic(cfg.agent, model.rssm.feature_size, model.spaces.actions).to(device)
-    agent.load_state_dict(payload["agent"])
-    return model.eval(), agent.eval(), cfg
+    return (*_dreamer(payload, cfg, path, device), cfg)
 
 
 def load_agent(
@@ -71,7 +79,7 @@ def load_agent(
     ``deterministic``) and the run config."""
     payload, cfg = load_run(path, device)
     if payload["kind"] == "dreamer":
-        model, agent, cfg = load_dreamer(path, device)
+        model, agent = _dreamer(payload, cfg, path, device)
         return (lambda env: dreamer_policy(model, agent, env, deterministic)), cfg
     if payload["kind"] in ("ppo", "shac"):  # the same depth actor
 
