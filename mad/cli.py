@@ -40,6 +40,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_train(commands)
     _add_eval(commands)
     _add_plot(commands)
+    _add_slim(commands)
     viz = commands.add_parser("viz", help="figures of saved results", description="Figures of saved results.")
     viz_commands = viz.add_subparsers(dest="viz_command", required=True, metavar="WHAT")
     _add_viz_rollout(viz_commands)
@@ -309,6 +310,30 @@ def _cmd_eval_wm(args: argparse.Namespace) -> int:
     print(text)
     if args.out:
         Path(args.out).write_text(text + "\n")
+    return 0
+
+
+def _add_slim(commands) -> None:
+    p = commands.add_parser(
+        "slim",
+        help="weights-only copy of a checkpoint, for shipping",
+        description="Write a weights-only copy of CHECKPOINT (no optimiser, RNG or generator state; with --half "
+        "float16 weights): it loads in mad eval, mad viz wm and mad export like the original, but cannot resume.",
+    )
+    p.add_argument("checkpoint", metavar="CHECKPOINT")
+    p.add_argument("--out", required=True, metavar="FILE.pt")
+    p.add_argument("--half", action="store_true", help="store floating-point tensors as float16")
+    p.set_defaults(func=_cmd_slim)
+
+
+def _cmd_slim(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from mad.utils.checkpoint import load_checkpoint, save_checkpoint, slim_checkpoint
+
+    path = save_checkpoint(args.out, slim_checkpoint(load_checkpoint(args.checkpoint), args.half))
+    sizes = {"bytes_in": Path(args.checkpoint).stat().st_size, "bytes_out": path.stat().st_size}
+    print(json.dumps({"checkpoint": args.checkpoint, "out": str(path), "half": args.half, **sizes}))
     return 0
 
 

@@ -8,6 +8,7 @@ save them. Each dataclass validates its own fields in ``__post_init__`` with :fu
 from __future__ import annotations
 
 import dataclasses
+import math
 import types
 import typing
 from pathlib import Path
@@ -90,6 +91,14 @@ def _coerce(value: Any, annotation: Any, path: str) -> Any:
         check_choice(path, value, args)
         return value
     if annotation is float:
+        if isinstance(value, str):  # YAML 1.1 reads exponent forms without a dot ("3e-4") as strings
+            try:
+                number = float(value)
+            except ValueError:
+                raise ConfigError(f"{path} must be a number, got {value!r}") from None
+            if not math.isfinite(number):
+                raise ConfigError(f"{path} must be a finite number, got {value!r}")
+            return number
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"{path} must be a number, got {value!r}")
         return float(value)

@@ -16,6 +16,7 @@ continuation heads read ``s_{t+1}`` (the world model predicts each entry's rewar
 from __future__ import annotations
 
 import copy
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -23,7 +24,7 @@ import torch
 from torch import Tensor, nn
 from torch.distributions import Independent, Normal
 
-from mad.config import check_range
+from mad.config import ConfigError, check_range
 from mad.models.distributions import TwoHot
 from mad.models.networks import MLP
 from mad.models.rssm import State, stack
@@ -47,6 +48,7 @@ class ActorCriticConfig:
     return_decay: float = 0.99  # EMA decay of the return percentiles
     min_std: float = 0.1  # actor standard deviation range (normalised action units)
     max_std: float = 1.0
+    init_std: float = 0.25  # untrained actor's std: exploration noise costs jerk reward (0.25 = 5 m/s^2 per axis)
     grad_clip: float = 100.0
     eps: float = 1e-5
 
@@ -64,6 +66,11 @@ class ActorCriticConfig:
             check_range(f"agent.{name}", getattr(self, name), 0.0, 1e3)
         check_range("agent.min_std", self.min_std, 1e-4, 10.0)
         check_range("agent.max_std", self.max_std, self.min_std, 10.0)
+        if not self.min_std < self.init_std < self.max_std:
+            raise ConfigError(
+                f"agent.init_std={self.init_std} must lie strictly between agent.min_std={self.min_std} and "
+                f"agent.max_std={self.max_std}"
+            )
         check_range("agent.grad_clip", self.grad_clip, 1e-6, 1e9)
         check_range("agent.eps", self.eps, 0.0, 1.0)
 
@@ -125,7 +132,8 @@ def init_mean_bias(layer: nn.Linear, initial_mean: Sequence[float] | None) -> No
 
 class Actor(nn.Module):
     """Features [..., F] -> diagonal Gaussian over normalised actions: mean ``tanh`` (inside [-1, 1]), standard
-    deviation squashed into [min_std, max_std]. Sampled actions are clipped to [-1, 1] by the caller."""
+    deviation squashed into [min_std, max_std] by a sigmoid whose offset puts an untrained actor at ``init_std``.
+    Sampled actions are clipped to [-1, 1] by the caller."""
 
     def __init__(
         self,
@@ -135,16 +143,19 @@ class Actor(nn.Module):
         layers: int,
         min_std: float,
         max_std: float,
+        init_std: float,
         initial_mean: Sequence[float] | None = None,
     ):
         super().__init__()
         self.net = MLP(features, 2 * actions, units, layers)
         init_mean_bias(self.net[-1], initial_mean)
         self.min_std, self.max_std = min_std, max_std
+        fraction = (init_std - min_std) / (max_std - min_std)
+        self.std_offset = math.log(fraction / (1.0 - fraction))  # sigmoid(offset) = fraction
 
     def forward(self, feature: Tensor) -> Independent:
         mean, std = self.net(feature).chunk(2, -1)
-        std = self.min_std + (self.max_std - self.min_std) * torch.sigmoid(std + 2.0)
+        std = self.min_std + (self.max_std - self.min_std) * torch.sigmoid(std + self.std_offset)
         return Independent(Normal(torch.tanh(mean), std), 1)
 
 
@@ -176,7 +187,9 @@ class ActorCritic(nn.Module):
     ):
         super().__init__()
         self.cfg = cfg
-        self.actor = Actor(features, actions, cfg.units, cfg.layers, cfg.min_std, cfg.max_std, initial_mean)
+        self.actor = Actor(
+            features, actions, cfg.units, cfg.layers, cfg.min_std, cfg.max_std, cfg.init_std, initial_mean
+        )
         self.critic = Critic(features, cfg.units, cfg.layers)
         self.slow_critic = copy.deepcopy(self.critic).requires_grad_(False)
         self.normaliser = ReturnNormaliser(cfg.return_decay)

@@ -120,7 +120,7 @@ class OnPolicyTrainer:
         return save_checkpoint(self.run_dir / CHECKPOINT, self.payload())
 
     def _load(self, path: Path) -> None:
-        payload = load_checkpoint(path, self.env.device)
+        payload = load_checkpoint(path, self.env.device, resumable=True)
         for name, module in self.modules().items():
             module.load_state_dict(payload[name])
         for name, optimizer in self.optimizers().items():

@@ -28,7 +28,7 @@ from mad.models.networks import MLP, DepthEncoder
 class ActorNetworkConfig:
     """Sizes of the actor and privileged critic networks shared by PPO and SHAC (and their MAD variants)."""
 
-    init_log_std: float = -0.5
+    init_log_std: float = -1.5  # std 0.22 of the action range: wider noise costs more jerk reward than survival pays
     units: int = 256
     layers: int = 2
     cnn_channels: int = 16

@@ -23,7 +23,6 @@ from mad.config import check_range
 
 @dataclass
 class SHACConfig(ActorNetworkConfig):
-    init_log_std: float = -1.0
     horizon: int = 32  # differentiable steps per actor update
     gamma: float = 0.99
     lam: float = 0.95  # TD(lambda) of the critic targets

@@ -200,7 +200,7 @@ class WorldModelTrainer:
         return save_checkpoint(self.run_dir / CHECKPOINT, self.payload())
 
     def _load(self, path: Path) -> None:
-        payload = load_checkpoint(path, self.env.device)
+        payload = load_checkpoint(path, self.env.device, resumable=True)
         self.model.load_state_dict(payload["model"])
         self.optimizer.load_state_dict(payload["optimizer"])
         self.env_steps, self.updates = int(payload["env_steps"]), int(payload["updates"])

@@ -19,8 +19,11 @@ def save_checkpoint(path: str | os.PathLike, payload: dict[str, Any]) -> Path:
     return atomic_write(path, lambda f: f.write(buffer.getbuffer()))
 
 
-def load_checkpoint(path: str | os.PathLike, map_location: torch.device | str = "cpu") -> dict[str, Any]:
-    """Read a checkpoint written by :func:`save_checkpoint`; clear errors for a missing or unreadable file."""
+def load_checkpoint(
+    path: str | os.PathLike, map_location: torch.device | str = "cpu", resumable: bool = False
+) -> dict[str, Any]:
+    """Read a checkpoint written by :func:`save_checkpoint`; clear errors for a missing or unreadable file, and
+    for a slim one (:func:`slim_checkpoint`) where ``resumable`` training state is needed."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint {str(path)!r} not found")
@@ -30,7 +33,30 @@ def load_checkpoint(path: str | os.PathLike, map_location: torch.device | str = 
         raise ValueError(f"{str(path)!r} is not a readable checkpoint: {error}") from error
     if not isinstance(payload, dict) or "kind" not in payload:
         raise ValueError(f"{str(path)!r} is not a MAD checkpoint (no 'kind' field)")
+    if resumable and payload.get("slim", False):
+        raise ValueError(
+            f"{str(path)!r} is a slim (weights-only) checkpoint without optimiser and RNG state; it evaluates and "
+            "exports but cannot resume training"
+        )
     return payload
+
+
+TRAINING_STATE = ("optimizer", "optimizers", "agent_optimizer", "rng", "generator")
+
+
+def slim_checkpoint(payload: dict[str, Any], half: bool = False) -> dict[str, Any]:
+    """A weights-only copy of a trainer checkpoint for shipping: the :data:`TRAINING_STATE` entries are dropped at
+    every level and, with ``half``, floating-point tensors are stored as float16 (``load_state_dict`` casts them
+    back into the float32 modules). Loaders read it like the full checkpoint; resuming refuses it."""
+
+    def strip(value: Any) -> Any:
+        if isinstance(value, dict):
+            return {key: strip(item) for key, item in value.items() if key not in TRAINING_STATE}
+        if half and isinstance(value, torch.Tensor) and value.is_floating_point():
+            return value.half()
+        return value
+
+    return {**strip(payload), "slim": True}
 
 
 def rng_state() -> dict[str, Any]:

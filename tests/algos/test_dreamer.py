@@ -71,11 +71,20 @@ def test_return_normaliser_percentiles_ema_and_floor():
 @given(st.integers(0, 10_000), st.floats(0.01, 100.0))
 def test_actor_mean_and_std_stay_in_bounds(seed, scale):
     torch.manual_seed(seed)
-    actor = Actor(8, 3, 16, 1, min_std=0.1, max_std=1.0)
+    actor = Actor(8, 3, 16, 1, min_std=0.1, max_std=1.0, init_std=0.25)
     policy = actor(scale * torch.randn(64, 8))
     assert policy.mean.abs().max() <= 1.0
     std = policy.base_dist.scale
     assert std.min() >= 0.1 - 1e-6 and std.max() <= 1.0 + 1e-6
+
+
+def test_untrained_actor_starts_at_initial_mean_and_std():
+    actor = Actor(8, 3, 16, 1, min_std=0.1, max_std=1.0, init_std=0.25, initial_mean=[0.0, 0.0, -0.5])
+    torch.nn.init.zeros_(actor.net[-1].weight)
+    torch.nn.init.zeros_(actor.net[-1].bias[3:])
+    policy = actor(torch.randn(5, 8))
+    assert torch.allclose(policy.mean, torch.tensor([0.0, 0.0, -0.5]).expand(5, 3), atol=1e-6)
+    assert torch.allclose(policy.base_dist.scale, torch.full((5, 3), 0.25), atol=1e-6)
 
 
 def test_task_agnostic_model_is_rejected():
@@ -116,6 +125,26 @@ def test_resume_continues_counters_and_optimisers(tmp_path):
         assert torch.equal(value, saved["agent"][key])
     resumed.train(progress=False)
     assert resumed.env_steps >= 480 and resumed.updates > first.updates
+
+
+def test_slim_checkpoint_loads_the_same_agent_and_refuses_to_resume(tmp_path):
+    """``mad slim --half`` keeps every weight (to float16 precision), drops the training state, and a run
+    holding only the slim file refuses to resume with a clear message."""
+    run = tmp_path / "run"
+    DreamerTrainer(_config(), run).train(progress=False)
+    slim_run = tmp_path / "slim"
+    slim_run.mkdir()
+    assert main(["slim", str(run / CHECKPOINT), "--out", str(slim_run / CHECKPOINT), "--half"]) == 0
+    assert (slim_run / CHECKPOINT).stat().st_size < 0.5 * (run / CHECKPOINT).stat().st_size
+    full_model, full_agent, _ = load_dreamer(run / CHECKPOINT)
+    slim_model, slim_agent, _ = load_dreamer(slim_run / CHECKPOINT)
+    for full, slim in ((full_model, slim_model), (full_agent, slim_agent)):
+        for (name, a), (_, b) in zip(full.state_dict().items(), slim.state_dict().items(), strict=True):
+            assert b.dtype == a.dtype, name  # float16 on disk, float32 once loaded
+            assert torch.allclose(a.float(), b.float(), rtol=1e-3, atol=1e-4), name
+    assert "optimizer" not in load_checkpoint(slim_run / CHECKPOINT)
+    with pytest.raises(ValueError, match="slim"):
+        DreamerTrainer(_config(), slim_run, resume=True)
 
 
 def test_nan_agent_loss_stops_with_intact_checkpoint(tmp_path):

@@ -100,21 +100,18 @@ def test_cli_train_ppo(tmp_path, capsys):
     assert lines[0]["parameters"]["actor"] > 0 and lines[-1]["env_steps"] == 256
 
 
-TRIVIAL = [  # no obstacles, the target 4 m ahead, 2 m/s desired speed, 5 s episodes
+TRIVIAL = [  # the paper's reward; no obstacles, the target 4 m ahead, 2 m/s desired speed, 5 s episodes
     "env.scene.n_obstacles=0",
     "env.scene.length=4",
     "env.max_speed=[2.0,2.0]",
     "env.episode_time=5",
-    # The jerk penalty (0.005 |u - thrust|^2) of noisy exploration outweighs the survival bonus, so that early
-    # on, crashing pays best; off here, so that the trivial task stays trivial.
-    "env.reward.jerk=0",
 ]
 
 
 def test_ppo_learns_to_reach_a_near_target(tmp_path):
     """A trivial task in well under a minute: the untrained policy hovers until the time-out; after training,
     the mean-action policy reaches the target in most held-out episodes and earns more reward per step."""
-    overrides = ["env.n_envs=32", "env_steps=49152", "agent.lr=0.001", "agent.init_log_std=-1.0"]
+    overrides = ["env.n_envs=32", "env_steps=49152", "agent.lr=0.001"]
     cfg = _config(*TRIVIAL, *overrides)
     trainer = PPOTrainer(cfg, tmp_path / "run")
     evaluation = dataclasses.replace(cfg.env, seed=999)

@@ -315,6 +315,15 @@ def test_bad_config_values():
         load_config(NavigationConfig, overrides=["scene.kind=jungle"])
     with pytest.raises(ConfigError, match=r"scene\.sparsity"):
         load_config(NavigationConfig, overrides=["scene.sparsity=-1"])
+    with pytest.raises(ConfigError, match=r"episode_time must be a number, got 'soon'"):
+        load_config(NavigationConfig, overrides=["episode_time=soon"])
+    with pytest.raises(ConfigError, match=r"episode_time must be a finite number"):
+        load_config(NavigationConfig, overrides=["episode_time=nan"])
+
+
+def test_exponent_overrides_are_numbers():
+    """YAML 1.1 reads ``3e1`` (no dot) as a string; float fields still take it as a number."""
+    assert load_config(NavigationConfig, overrides=["episode_time=3e1"]).episode_time == 30.0
 
 
 def test_bad_actions():
