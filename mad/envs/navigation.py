@@ -6,9 +6,10 @@ Batched and torch-native: ``reset() -> obs`` and ``step(action) -> (obs, reward,
 ``env.state`` after ``step`` already holds the reset state of the envs that finished). Actions are desired thrust
 accelerations (m/s^2) in the local frame, clipped to ``env.action_low`` / ``env.action_high``.
 
-Episode ends: collision (the drone sphere of ``drone_radius`` touches an obstacle or the ground) *terminates*;
-reaching the target (within ``success_radius``, without collision), the time limit, or leaving the arena
-*truncate* (a learner should bootstrap there). Time alignment: the observation returned by ``step`` is rendered
+Episode ends: collision (the drone sphere of ``drone_radius`` touches an obstacle or the ground) and leaving the
+arena *terminate* (no flight continues past them: a learner bootstrapping there would value an exit like a clean
+flight on, and with the survival bonus per step, an exit over the obstacles would pay); reaching the target (within
+``success_radius``, without collision) and the time limit *truncate* (a learner should bootstrap there). Time alignment: the observation returned by ``step`` is rendered
 from the state *after* the step, and the reward scores that same transition.
 """
 
@@ -336,8 +337,8 @@ class NavigationEnv:
         with self._phase("bookkeeping"):
             self.episode_step += 1
             time_out = self.episode_step >= self.max_episode_steps
-            terminated = collided
-            truncated = ~collided & (success | time_out | outside)
+            terminated = collided | (outside & ~success)
+            truncated = ~terminated & (success | time_out)
             speed = state.velocity.detach().norm(dim=-1)
             self.path_length += (state.position - previous.position).detach().norm(dim=-1)
             self.peak_speed = torch.maximum(self.peak_speed, speed)

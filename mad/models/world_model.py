@@ -64,6 +64,7 @@ class WorldModelConfig:
     kl_representation: float = 0.1
     free_bits: float = 1.0
     recon_scale: float = 1.0
+    sensory_scale: float = 1.0  # weight of the sensory term inside the reconstruction (grid terms sum 8,000 voxels)
     occupancy_positive_weight: float = 1.0  # BCE weight of occupied (visible) voxels; 1 = paper eq. (10)
     lr: float = 1e-4
     eps: float = 1e-8
@@ -84,7 +85,9 @@ class WorldModelConfig:
         check_range("model.grid_stages", self.grid_stages, 1, 6)
         check_range("model.unimix", self.unimix, 0.0, 1.0)
         check_range("model.reward_bins", self.reward_bins, 2, 4096)
-        for name in ("kl_dynamics", "kl_representation", "free_bits", "recon_scale", "occupancy_positive_weight"):
+        for name in (
+            "kl_dynamics", "kl_representation", "free_bits", "recon_scale", "sensory_scale", "occupancy_positive_weight"
+        ):  # fmt: skip
             check_range(f"model.{name}", getattr(self, name), 0.0, 1e3)
         check_range("model.lr", self.lr, 1e-8, 1.0)
         check_range("model.eps", self.eps, 0.0, 1.0)
@@ -224,7 +227,7 @@ class WorldModel(nn.Module):
             terms["depth"] = (out["depth"] - batch["depth"] / self.spaces.max_range).square().sum((-2, -1))
         if "sensory" in out:
             target = symlog(batch["proprioception"][..., self.sensory_dims])
-            terms["sensory"] = (out["sensory"] - target).square().sum(-1)
+            terms["sensory"] = cfg.sensory_scale * (out["sensory"] - target).square().sum(-1)
         if "reward" in out:
             terms["reward"] = self.two_hot.loss(out["reward"], batch["reward"])
         terms["continuation"] = F.binary_cross_entropy_with_logits(

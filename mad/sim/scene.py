@@ -47,7 +47,7 @@ class SceneConfig:
     width: float = 12.0  # cluttered / forest: lateral extent of the obstacle area (m)
     clearance: float = 1.5  # cluttered: free radius around start and target (m)
     flight_height: tuple[float, float] = (1.0, 3.0)  # start / target height range (m)
-    ceiling: float = 8.0  # arena top for cluttered / forest (m); leaving the arena truncates
+    ceiling: float = 8.0  # arena top for cluttered / forest (m); leaving the arena terminates
 
     def __post_init__(self) -> None:
         check_choice("scene.kind", self.kind, SCENE_KINDS)
@@ -71,7 +71,7 @@ class Scene:
     ground_height: Tensor  # [n]
     start: Tensor  # [n, 3]
     target: Tensor  # [n, 3]
-    arena_low: Tensor  # [n, 3] leaving [arena_low, arena_high] truncates the episode
+    arena_low: Tensor  # [n, 3] leaving [arena_low, arena_high] terminates the episode
     arena_high: Tensor  # [n, 3]
 
     @property

@@ -12,12 +12,13 @@ from hypothesis import strategies as st
 
 from mad.algos.checkpoints import load_agent, load_dreamer, load_world_model
 from mad.algos.collect import hover_action
-from mad.algos.dreamer import Actor, ReturnNormaliser, lambda_returns
+from mad.algos.dreamer import Actor, ActorCritic, ActorCriticConfig, ReturnNormaliser, lambda_returns
 from mad.algos.dreamer_trainer import DreamerTrainConfig, DreamerTrainer
 from mad.algos.run import CHECKPOINT
 from mad.cli import main
 from mad.config import ConfigError, load_config
 from mad.eval.agent_eval import evaluate_policy
+from mad.models.rssm import State
 from mad.utils.checkpoint import load_checkpoint
 
 SHORT = ["env_steps=320", "eval_every=100000", "replay_ratio=4"]
@@ -85,6 +86,46 @@ def test_untrained_actor_starts_at_initial_mean_and_std():
     policy = actor(torch.randn(5, 8))
     assert torch.allclose(policy.mean, torch.tensor([0.0, 0.0, -0.5]).expand(5, 3), atol=1e-6)
     assert torch.allclose(policy.base_dist.scale, torch.full((5, 3), 0.25), atol=1e-6)
+
+
+class _PointModel:
+    """A known world model for the actor-critic alone: the feature is a 3-D position, an action moves it by
+    ``0.2 a`` and the reward of reaching ``x'`` is ``-|x'|``, so the best action points at the origin."""
+
+    class rssm:  # noqa: N801 - mirrors WorldModel.rssm
+        @staticmethod
+        def img_step(state: State, action: torch.Tensor, sample: bool = True) -> State:
+            return State(state.deter + 0.2 * action, state.stoch, state.logits)
+
+    @staticmethod
+    def decode(feature: torch.Tensor, names) -> dict[str, torch.Tensor]:
+        position = feature[..., :3]
+        return {"reward": -position.norm(dim=-1), "continuation": torch.ones_like(position[..., 0])}
+
+
+def test_actor_critic_solves_a_known_imagined_problem():
+    """REINFORCE on normalised lambda-returns with the two-hot critic finds the analytic optimum of
+    :class:`_PointModel`: after 200 updates the mean action points at the origin from random positions (the
+    untrained actor's direction is unrelated to it) and the imagined return has improved."""
+    torch.manual_seed(0)
+    cfg = ActorCriticConfig(units=64, layers=1, starts=256, horizon=16, actor_lr=1e-3, critic_lr=1e-3)
+    agent = ActorCritic(cfg, features=3, actions=3)
+    empty = torch.zeros(256, 0, 1)
+    probe = torch.rand(1000, 3) * 2 - 1
+
+    def alignment() -> float:  # mean cosine between the mean action and the direction to the origin
+        with torch.no_grad():
+            action = agent.actor(probe).mean
+        return torch.nn.functional.cosine_similarity(action, -probe, dim=-1).mean().item()
+
+    before = alignment()
+    returns = []
+    for _ in range(200):
+        metrics = agent.update(_PointModel(), State(torch.rand(256, 3) * 4 - 2, empty, empty))
+        returns.append(metrics["agent/return"].item())
+    assert abs(before) < 0.5
+    assert alignment() > 0.9
+    assert sum(returns[-20:]) / 20 > 0.5 * sum(returns[:20]) / 20  # returns are negative: |R| at least halved
 
 
 def test_task_agnostic_model_is_rejected():

@@ -403,12 +403,12 @@ def test_success_truncates_and_final_observation():
     assert obs["depth"].shape == (4, 9, 16) and final["depth"].shape == (4, 9, 16)
 
 
-def test_leaving_arena_truncates():
+def test_leaving_arena_terminates():
     env = NavigationEnv(NavigationConfig(n_envs=2, render_depth=False, seed=4))
     env.reset()
     env.state.position[0, 2] = env.scene.arena_high[0, 2] + 0.5
     _, _, terminated, truncated, info = env.step(_hover(env))
-    assert truncated.tolist() == [True, False] and not terminated.any()
+    assert terminated.tolist() == [True, False] and not truncated.any()
     assert info["episode"]["out_of_arena"].tolist() == [True]
 
 
