@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from collections.abc import Sequence
 
@@ -29,6 +30,22 @@ POLICIES = (
     "straight",
     "wander",
 )  # mirrors mad.envs.policies.POLICIES (kept here for a torch-free --help)
+
+
+def _json(value) -> str:
+    """Strict JSON of a command's result: non-finite numbers (e.g. the completion time of an agent that never
+    arrived) become ``null``, which every JSON reader accepts, where ``NaN`` is not JSON."""
+
+    def clean(item):
+        if isinstance(item, float) and not math.isfinite(item):
+            return None
+        if isinstance(item, dict):
+            return {key: clean(v) for key, v in item.items()}
+        if isinstance(item, (list, tuple)):
+            return [clean(v) for v in item]
+        return item
+
+    return json.dumps(clean(value), allow_nan=False)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -126,7 +143,7 @@ def _cmd_rollout(args: argparse.Namespace) -> int:
         "successes": int(data["success"].sum()),
         "collisions": int(data["collision"].sum()),
     }
-    print(json.dumps(summary))
+    print(_json(summary))
     return 0
 
 
@@ -175,9 +192,9 @@ def _run_trainer(config_class, trainer_class, presets: str, args: argparse.Names
     else:
         cfg = load_config(config_class, f"{presets}/{args.preset}", overrides)
     trainer = trainer_class(cfg, args.run_dir, resume=args.resume)
-    print(json.dumps({"run_dir": args.run_dir, "parameters": trainer.parameter_counts()}))
+    print(_json({"run_dir": args.run_dir, "parameters": trainer.parameter_counts()}))
     evaluation = trainer.train()
-    print(json.dumps({"env_steps": trainer.env_steps, "updates": trainer.updates, **evaluation}))
+    print(_json({"env_steps": trainer.env_steps, "updates": trainer.updates, **evaluation}))
     return 0
 
 
@@ -266,7 +283,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     if env_cfg.scene.kind == "forest":
         summary["sparsity"] = env_cfg.scene.sparsity
     summary["max_speed"] = list(env_cfg.max_speed)
-    text = json.dumps(summary)
+    text = _json(summary)
     print(text)
     if args.out:
         Path(args.out).write_text(text + "\n")
@@ -306,7 +323,7 @@ def _cmd_eval_wm(args: argparse.Namespace) -> int:
     model, cfg = load_world_model(args.checkpoint)
     sequences = held_out_set(cfg, args.envs, args.steps, args.scene)
     scores = score_world_model(model, sequences, cfg.context, cfg.horizon)
-    text = json.dumps({"checkpoint": args.checkpoint, "scene": args.scene or cfg.env.scene.kind, **scores})
+    text = _json({"checkpoint": args.checkpoint, "scene": args.scene or cfg.env.scene.kind, **scores})
     print(text)
     if args.out:
         Path(args.out).write_text(text + "\n")
@@ -333,7 +350,7 @@ def _cmd_slim(args: argparse.Namespace) -> int:
 
     path = save_checkpoint(args.out, slim_checkpoint(load_checkpoint(args.checkpoint), args.half))
     sizes = {"bytes_in": Path(args.checkpoint).stat().st_size, "bytes_out": path.stat().st_size}
-    print(json.dumps({"checkpoint": args.checkpoint, "out": str(path), "half": args.half, **sizes}))
+    print(_json({"checkpoint": args.checkpoint, "out": str(path), "half": args.half, **sizes}))
     return 0
 
 
@@ -361,7 +378,7 @@ def _cmd_plot(args: argparse.Namespace) -> int:
 
     metrics = args.metric or ["episode/success", "episode/return"]
     path = learning_curves_figure(args.run_dirs, args.out, metrics, args.x, args.smooth)
-    print(json.dumps({"figure": str(path), "runs": args.run_dirs, "metrics": metrics}))
+    print(_json({"figure": str(path), "runs": args.run_dirs, "metrics": metrics}))
     return 0
 
 
@@ -384,7 +401,7 @@ def _cmd_viz_rollout(args: argparse.Namespace) -> int:
     from mad.eval.rollout import load_rollout
 
     path = plot_rollout(load_rollout(args.file), args.out, env_ids=args.envs, n_frames=args.frames)
-    print(json.dumps({"file": str(path)}))
+    print(_json({"file": str(path)}))
     return 0
 
 
@@ -414,7 +431,7 @@ def _cmd_viz_grid(args: argparse.Namespace) -> int:
     summary = {"file": str(path)}
     if args.gif is not None:
         summary["gif"] = str(animate_grid(data, args.gif, env=args.env, step=args.step, max_frames=args.frames))
-    print(json.dumps(summary))
+    print(_json(summary))
     return 0
 
 
@@ -461,7 +478,7 @@ def _cmd_viz_wm(args: argparse.Namespace) -> int:
         if not metrics.is_file():
             raise FileNotFoundError(f"--curves: no metrics.jsonl beside {args.checkpoint!r}")
         result["curves"] = str(training_curves_figure(read_metrics(metrics), args.curves))
-    print(json.dumps(result))
+    print(_json(result))
     return 0
 
 

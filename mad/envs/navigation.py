@@ -9,8 +9,9 @@ accelerations (m/s^2) in the local frame, clipped to ``env.action_low`` / ``env.
 Episode ends: collision (the drone sphere of ``drone_radius`` touches an obstacle or the ground) and leaving the
 arena *terminate* (no flight continues past them: a learner bootstrapping there would value an exit like a clean
 flight on, and with the survival bonus per step, an exit over the obstacles would pay); reaching the target (within
-``success_radius``, without collision) and the time limit *truncate* (a learner should bootstrap there). Time alignment: the observation returned by ``step`` is rendered
-from the state *after* the step, and the reward scores that same transition.
+``success_radius``, without collision) and the time limit *truncate* (a learner should bootstrap there).
+Time alignment: the observation returned by ``step`` is rendered from the state *after* the step, and the reward
+scores that same transition.
 """
 
 from __future__ import annotations

@@ -30,10 +30,16 @@ def evaluate_policy(
     Returns the rates of each outcome (they sum to 1), the mean episode return and reward per step (returns
     favour long episodes: a success ends one early), mean and peak speed (m/s; peak =
     the largest over all episodes, mean of the per-episode peaks as ``peak_speed_mean``), path length (m) and
-    episode time (s) over all episodes, and completion time (s) of the successful ones (NaN if none)."""
+    episode time (s) over all episodes, and completion time (s) of the successful ones (NaN if none). The same
+    config, seed and policy give the same scores: the global torch RNG is seeded for the duration."""
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
         raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
-    env = NavigationEnv(dataclasses.replace(env_cfg, n_envs=episodes))
+    with torch.random.fork_rng(devices=[]):  # the policy's own draws (e.g. sampled latents) are seeded too
+        torch.manual_seed(env_cfg.seed)
+        return _evaluate(NavigationEnv(dataclasses.replace(env_cfg, n_envs=episodes)), policy, episodes, progress)
+
+
+def _evaluate(env: NavigationEnv, policy: Callable[[NavigationEnv], Policy], episodes: int, progress: bool | None):
     act = policy(env)
     obs = env.reset()
     is_first = torch.ones(episodes, dtype=torch.bool, device=env.device)

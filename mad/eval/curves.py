@@ -30,7 +30,7 @@ def group_name(run_dir: str | Path) -> str:
 
 
 def run_curve(run_dir: str | Path, metric: str, x: str = "steps", smooth: int = 5) -> tuple[np.ndarray, np.ndarray]:
-    """(x, y) of ``metric`` in a run's ``metrics.jsonl``, y smoothed by a moving mean over ``smooth`` records."""
+    """(x, y) of ``metric`` in a run's ``metrics.jsonl``, y smoothed by a trailing mean over ``smooth`` records."""
     path = Path(run_dir) / "metrics.jsonl"
     if not path.is_file():
         raise FileNotFoundError(f"no metrics.jsonl in {str(run_dir)!r}")
@@ -39,10 +39,16 @@ def run_curve(run_dir: str | Path, metric: str, x: str = "steps", smooth: int = 
     if not rows:
         raise ValueError(f"{str(path)!r} has no records of {metric!r} with {key!r}")
     xs, ys = (np.asarray(v, dtype=np.float64) for v in zip(*rows, strict=True))
-    if smooth > 1 and len(ys) >= smooth:
-        ys = np.convolve(ys, np.ones(smooth) / smooth, mode="valid")
-        xs = xs[smooth - 1 :]
-    return xs, ys
+    return xs, trailing_mean(ys, smooth)
+
+
+def trailing_mean(values: np.ndarray, window: int) -> np.ndarray:
+    """Mean of each value and up to ``window - 1`` values before it: every record keeps its point (the first
+    ones average over what there is), so a curve starts where the run's records start."""
+    sums = np.concatenate([[0.0], np.cumsum(values)])
+    index = np.arange(1, len(values) + 1)
+    start = np.maximum(index - max(window, 1), 0)
+    return (sums[index] - sums[start]) / (index - start)
 
 
 def learning_curves_figure(

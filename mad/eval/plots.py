@@ -93,8 +93,10 @@ def _draw_env(ax, data: dict[str, np.ndarray], env: int, color) -> None:
             outcome = "success"
         elif data["collision"][last, env]:
             outcome = "collision"
+        elif data["terminated"][last, env]:
+            outcome = "left arena"
         elif data["truncated"][last, env]:
-            outcome = "time out / left arena"
+            outcome = "time out"
     ax.set_title(
         f"env {env}: episode 1 of {n_episodes} ({outcome}, {steps.size} steps), v_max {data['max_speed'][env]:.1f} m/s",
         fontsize=9,

@@ -92,7 +92,7 @@ class _PointModel:
     """A known world model for the actor-critic alone: the feature is a 3-D position, an action moves it by
     ``0.2 a`` and the reward of reaching ``x'`` is ``-|x'|``, so the best action points at the origin."""
 
-    class rssm:  # noqa: N801 - mirrors WorldModel.rssm
+    class rssm:
         @staticmethod
         def img_step(state: State, action: torch.Tensor, sample: bool = True) -> State:
             return State(state.deter + 0.2 * action, state.stoch, state.logits)
@@ -148,6 +148,9 @@ def test_train_checkpoint_and_eval(tmp_path, algo):
     scores = evaluate_policy(cfg.env, policy, episodes=3)
     rates = [scores[f"{k}_rate"] for k in ("success", "collision", "time_out", "out_of_arena")]
     assert abs(sum(rates) - 1.0) < 1e-6
+    torch.rand(7)  # whatever the caller's RNG did, the sampled latents repeat: the same scores
+    again = evaluate_policy(cfg.env, policy, episodes=3)
+    assert {k: v for k, v in again.items() if v == v} == {k: v for k, v in scores.items() if v == v}
 
 
 def test_resume_continues_counters_and_optimisers(tmp_path):
@@ -211,8 +214,11 @@ def test_cli_train_then_eval(tmp_path, capsys):
     plot = tmp_path / "traj.png"
     code = main(["eval", f"{run}/{CHECKPOINT}", "--episodes", "2", "--scene", "forest", "--plot", str(plot)])
     assert code == 0 and plot.stat().st_size > 0
-    scores = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    strict = {"parse_constant": lambda name: pytest.fail(f"{name} is not JSON")}
+    scores = json.loads(capsys.readouterr().out.strip().splitlines()[-1], **strict)
     assert scores["scene"] == "forest" and scores["episodes"] == 2
+    if scores["success_rate"] == 0.0:  # no arrival: no completion time, written as null
+        assert scores["completion_time"] is None
 
 
 def test_untrained_actor_starts_at_hover(tmp_path):

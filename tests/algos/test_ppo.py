@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import json
 
 import pytest
@@ -10,7 +9,7 @@ import torch
 
 from mad.algos.checkpoints import load_agent
 from mad.algos.ppo import RunningMeanStd, clipped_policy_loss, gae
-from mad.algos.ppo_trainer import PPOPolicy, PPOTrainConfig, PPOTrainer
+from mad.algos.ppo_trainer import PPOTrainConfig, PPOTrainer
 from mad.algos.run import CHECKPOINT
 from mad.cli import main
 from mad.config import load_config
@@ -100,28 +99,11 @@ def test_cli_train_ppo(tmp_path, capsys):
     assert lines[0]["parameters"]["actor"] > 0 and lines[-1]["env_steps"] == 256
 
 
-TRIVIAL = [  # the paper's reward; no obstacles, the target 4 m ahead, 2 m/s desired speed, 5 s episodes
-    "env.scene.n_obstacles=0",
-    "env.scene.length=4",
-    "env.max_speed=[2.0,2.0]",
-    "env.episode_time=5",
-]
-
-
-def test_ppo_learns_to_reach_a_near_target(tmp_path):
+def test_ppo_learns_to_reach_a_near_target(tmp_path, trivial_task):
     """A trivial task in well under a minute: the untrained policy hovers until the time-out; after training,
     the mean-action policy reaches the target in most held-out episodes and earns more reward per step."""
-    overrides = ["env.n_envs=32", "env_steps=49152", "agent.lr=0.001"]
-    cfg = _config(*TRIVIAL, *overrides)
-    trainer = PPOTrainer(cfg, tmp_path / "run")
-    evaluation = dataclasses.replace(cfg.env, seed=999)
-
-    def policy(env):
-        return PPOPolicy(trainer.actor, env, deterministic=True)
-
-    before = evaluate_policy(evaluation, policy, episodes=16)
-    trainer.train(progress=False)
-    after = evaluate_policy(evaluation, policy, episodes=16)
+    cfg = _config(*trivial_task.overrides, "env.n_envs=32", "env_steps=98304", "agent.lr=0.001", "agent.entropy=0.01")
+    before, after = trivial_task.before_and_after(PPOTrainer(cfg, tmp_path / "run"))
     assert before["success_rate"] == 0.0
     assert after["success_rate"] >= 0.5, after
     assert after["reward_per_step"] > before["reward_per_step"] + 0.1, (before, after)
