@@ -58,6 +58,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_eval(commands)
     _add_plot(commands)
     _add_slim(commands)
+    _add_export(commands)
+    _add_fly(commands)
     viz = commands.add_parser("viz", help="figures of saved results", description="Figures of saved results.")
     viz_commands = viz.add_subparsers(dest="viz_command", required=True, metavar="WHAT")
     _add_viz_rollout(viz_commands)
@@ -243,6 +245,12 @@ def _add_eval(commands) -> None:
         "time. With --plot, also fly 4 episodes and draw their trajectories.",
     )
     p.add_argument("checkpoint", metavar="CHECKPOINT")
+    _add_scene_arguments(p)
+    p.set_defaults(func=_cmd_eval)
+
+
+def _add_scene_arguments(p: argparse.ArgumentParser) -> None:
+    """The evaluation arguments ``mad eval`` and ``mad fly`` share."""
     p.add_argument("--scene", choices=SCENES, help="scene kind (default: the run's)")
     p.add_argument("--sparsity", type=float, help="forest: area per tree in m^2 (default: the run's)")
     p.add_argument("--max-speed", type=float, help="desired max speed in m/s for every episode (default: the run's)")
@@ -250,36 +258,41 @@ def _add_eval(commands) -> None:
     p.add_argument("--seed", type=int, default=12345, help="scene seed (default: %(default)s, unseen in training)")
     p.add_argument("--out", metavar="FILE.json", help="also write the JSON here")
     p.add_argument("--plot", metavar="FILE.png", help="trajectory figure of 4 episodes")
-    p.set_defaults(func=_cmd_eval)
 
 
-def eval_env_config(cfg, args: argparse.Namespace):
-    """The run's env config with the scene, sparsity, speed and seed asked for (no grid maps: agents act on depth
-    and proprioception; no gradients through the simulator)."""
+def eval_env_config(env, args: argparse.Namespace):
+    """The run's env config ``env`` with the scene, sparsity, speed and seed asked for (no grid maps: agents act on
+    depth and proprioception; no gradients through the simulator)."""
     import dataclasses
 
-    scene = cfg.env.scene
+    scene = env.scene
     if args.scene is not None:
         scene = dataclasses.replace(scene, kind=args.scene)
     if args.sparsity is not None:
         scene = dataclasses.replace(scene, sparsity=args.sparsity)
-    max_speed = cfg.env.max_speed if args.max_speed is None else (args.max_speed, args.max_speed)
+    max_speed = env.max_speed if args.max_speed is None else (args.max_speed, args.max_speed)
     return dataclasses.replace(
-        cfg.env, scene=scene, max_speed=max_speed, seed=args.seed, grid_maps=False, differentiable=False
+        env, scene=scene, max_speed=max_speed, seed=args.seed, grid_maps=False, differentiable=False
     )
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
+    from mad.algos.checkpoints import load_agent
+
+    policy, cfg = load_agent(args.checkpoint)
+    return _score(policy, eval_env_config(cfg.env, args), args, {"checkpoint": args.checkpoint})
+
+
+def _score(policy, env_cfg, args: argparse.Namespace, source: dict) -> int:
+    """Fly ``args.episodes`` episodes with ``policy`` (an ``env -> policy`` factory), print the JSON of ``mad eval``
+    (``source`` first), write it to ``args.out`` and the trajectories of 4 episodes to ``args.plot`` if asked."""
     import dataclasses
     from pathlib import Path
 
-    from mad.algos.checkpoints import load_agent
     from mad.eval.agent_eval import evaluate_policy
 
-    policy, cfg = load_agent(args.checkpoint)
-    env_cfg = eval_env_config(cfg, args)
     scores = evaluate_policy(env_cfg, policy, args.episodes)
-    summary = {"checkpoint": args.checkpoint, "scene": env_cfg.scene.kind, "seed": args.seed, **scores}
+    summary = {**source, "scene": env_cfg.scene.kind, "seed": args.seed, **scores}
     if env_cfg.scene.kind == "forest":
         summary["sparsity"] = env_cfg.scene.sparsity
     summary["max_speed"] = list(env_cfg.max_speed)
@@ -295,6 +308,49 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         data = collect_rollout(dataclasses.replace(env_cfg, n_envs=4), steps, policy, label="agent")
         plot_rollout(data, args.plot)
     return 0
+
+
+def _add_export(commands) -> None:
+    p = commands.add_parser(
+        "export",
+        help="export an agent as an ONNX policy",
+        description="Write DIR/policy.onnx (encoders, RSSM posterior step, actor mean; recurrent state and previous "
+        "action as inputs and outputs; dynamic batch), observation.onnx (odometry -> sensory vector), setpoint.onnx "
+        "(command -> attitude quaternion and normalised thrust) and policy.json (shapes, units, frames, camera, "
+        "grid) for the MAD-Dreamer / DreamerV3 / MAD-PPO / MAD-SHAC agent of CHECKPOINT.",
+    )
+    p.add_argument("checkpoint", metavar="CHECKPOINT")
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    p.set_defaults(func=_cmd_export)
+
+
+def _cmd_export(args: argparse.Namespace) -> int:
+    from mad.deploy.export import export_policy
+
+    manifest = export_policy(args.checkpoint, args.out)
+    print(_json({"checkpoint": args.checkpoint, "manifest": str(manifest)}))
+    return 0
+
+
+def _add_fly(commands) -> None:
+    p = commands.add_parser(
+        "fly",
+        help="fly an exported ONNX policy in the simulator",
+        description="Fly --episodes episodes with the policy exported to DIR through the onnxruntime runtime "
+        "(mad.deploy.runtime: odometry and depth in, command out; no PyTorch model in the loop) and print the JSON "
+        "of mad eval.",
+    )
+    p.add_argument("directory", metavar="DIR", help="a folder written by mad export")
+    _add_scene_arguments(p)
+    p.add_argument("--threads", type=int, default=1, help="onnxruntime threads (default: %(default)s)")
+    p.set_defaults(func=_cmd_fly)
+
+
+def _cmd_fly(args: argparse.Namespace) -> int:
+    from mad.deploy.fly import deployed_policy, exported_env_config
+
+    env_cfg = eval_env_config(exported_env_config(args.directory), args)
+    return _score(deployed_policy(args.directory, args.threads), env_cfg, args, {"policy": args.directory})
 
 
 def _add_eval_wm(commands) -> None:

@@ -8,13 +8,13 @@ from pathlib import Path
 import torch
 
 from mad.algos.dreamer import ActorCritic
-from mad.algos.dreamer_trainer import DreamerTrainConfig, dreamer_policy
+from mad.algos.dreamer_trainer import DreamerTrainConfig
 from mad.algos.features import FeatureActor
-from mad.algos.latent_policy import LatentPolicy
+from mad.algos.latent_policy import LatentActor
 from mad.algos.mad_on_policy import MADPPOTrainConfig, MADSHACTrainConfig
 from mad.algos.ppo_trainer import PPOPolicy, PPOTrainConfig, build_depth_actor
 from mad.algos.shac_trainer import SHACTrainConfig
-from mad.algos.world_model_trainer import WorldModelTrainConfig, spaces_of
+from mad.algos.world_model_trainer import WorldModelTrainConfig, env_spaces
 from mad.config import from_dict
 from mad.envs.navigation import NavigationEnv
 from mad.envs.policies import Policy
@@ -78,9 +78,6 @@ def load_agent(
     """A policy factory ``env -> policy`` for the agent of a checkpoint (mean actions unless not
     ``deterministic``) and the run config."""
     payload, cfg = load_run(path, device)
-    if payload["kind"] == "dreamer":
-        model, agent = _dreamer(payload, cfg, path, device)
-        return (lambda env: dreamer_policy(model, agent, env, deterministic)), cfg
     if payload["kind"] in ("ppo", "shac"):  # the same depth actor
 
         def depth_policy(env: NavigationEnv) -> Policy:
@@ -89,22 +86,34 @@ def load_agent(
             return PPOPolicy(actor.eval(), env, deterministic=deterministic)
 
         return depth_policy, cfg
-    if payload["kind"] in ("mad-ppo", "mad-shac"):  # MAD features + the target velocity
-
-        def feature_policy(env: NavigationEnv) -> Policy:
-            model = mad_world_model(payload, env)
-            actor = FeatureActor(model.rssm.feature_size, env.action_dim, cfg.agent.units, cfg.agent.layers, 0.0, None)
-            actor.load_state_dict(payload["actor"])
-            actor = actor.to(env.device).eval()
-            return LatentPolicy(model, lambda features, obs: actor({**obs, "features": features}), env, deterministic)
-
-        return feature_policy, cfg
-    raise ValueError(f"{str(path)!r} holds a {payload['kind']!r} checkpoint, not an agent")
+    model, actor = _latent_agent(payload, cfg, path, device)
+    return (lambda env: actor.policy(model, env, deterministic)), cfg
 
 
-def mad_world_model(payload: dict, env: NavigationEnv) -> WorldModel:
+def load_latent_agent(path: str | Path, device: torch.device | str = "cpu") -> tuple[WorldModel, LatentActor, object]:
+    """World model and actor (eval mode) and run config of an agent acting on a world model's posterior
+    (``dreamer``, ``mad-ppo`` or ``mad-shac`` checkpoint): what ``mad export`` exports."""
+    payload, cfg = load_run(path, device)
+    return (*_latent_agent(payload, cfg, path, device), cfg)
+
+
+def _latent_agent(payload: dict, cfg, path: str | Path, device: torch.device | str) -> tuple[WorldModel, LatentActor]:
+    kind = payload["kind"]
+    if kind == "dreamer":
+        model, agent = _dreamer(payload, cfg, path, device)
+        return model, LatentActor(agent.actor, reads_proprioception=False)
+    if kind in ("mad-ppo", "mad-shac"):  # MAD features + the target velocity
+        model = mad_world_model(payload, env_spaces(cfg.env), device)
+        agent = cfg.agent
+        actor = FeatureActor(model.rssm.feature_size, model.spaces.actions, agent.units, agent.layers, 0.0, None)
+        actor.load_state_dict(payload["actor"])
+        return model, LatentActor(actor.to(device).eval(), reads_proprioception=True)
+    raise ValueError(f"{str(path)!r} holds a {kind!r} checkpoint, not an agent acting on a world model's state")
+
+
+def mad_world_model(payload: dict, spaces: Spaces, device: torch.device | str) -> WorldModel:
     """The MAD (trained online or frozen) of a MAD-PPO / MAD-SHAC checkpoint, in eval mode."""
     state = payload["mad"]
-    model = WorldModel(from_dict(WorldModelConfig, state["model_config"]), spaces_of(env)).to(env.device)
+    model = WorldModel(from_dict(WorldModelConfig, state["model_config"]), spaces).to(device)
     model.load_state_dict(state["model"])
     return model.eval()

@@ -153,10 +153,16 @@ class Actor(nn.Module):
         fraction = (init_std - min_std) / (max_std - min_std)
         self.std_offset = math.log(fraction / (1.0 - fraction))  # sigmoid(offset) = fraction
 
-    def forward(self, feature: Tensor) -> Independent:
+    def _mean_std(self, feature: Tensor) -> tuple[Tensor, Tensor]:
         mean, std = self.net(feature).chunk(2, -1)
-        std = self.min_std + (self.max_std - self.min_std) * torch.sigmoid(std + self.std_offset)
-        return Independent(Normal(torch.tanh(mean), std), 1)
+        return torch.tanh(mean), self.min_std + (self.max_std - self.min_std) * torch.sigmoid(std + self.std_offset)
+
+    def forward(self, feature: Tensor) -> Independent:
+        return Independent(Normal(*self._mean_std(feature)), 1)
+
+    def mean_action(self, feature: Tensor) -> Tensor:
+        """The distribution's mean [..., A] without building it (what an exported policy computes)."""
+        return self._mean_std(feature)[0]
 
 
 class Critic(nn.Module):

@@ -15,13 +15,13 @@ from typing import ClassVar
 import torch
 from torch import Tensor
 
-from mad.algos.collect import hover_action
+from mad.algos.collect import hover_action, normalise_action
 from mad.algos.dreamer import ActorCritic, ActorCriticConfig
 from mad.algos.latent_policy import LatentPolicy
 from mad.algos.world_model_trainer import WorldModelTrainConfig, WorldModelTrainer
-from mad.config import ConfigError
+from mad.config import ConfigError, check_choice
 from mad.envs.navigation import NavigationEnv
-from mad.envs.policies import POLICIES, Policy
+from mad.envs.policies import POLICIES, Policy, make_policy
 from mad.models.rssm import index
 from mad.models.world_model import WorldModel
 from mad.utils.checkpoint import load_checkpoint
@@ -31,11 +31,13 @@ from mad.utils.checkpoint import load_checkpoint
 class DreamerTrainConfig(WorldModelTrainConfig):
     agent: ActorCriticConfig = field(default_factory=ActorCriticConfig)
     behaviour: str = "actor"  # "actor" (on-policy Dreamer) or a scripted policy of mad.envs.policies
+    prefill_behaviour: str = "actor"  # collects the first ``prefill`` env steps ("random": DreamerV3's uniform fill)
 
     BEHAVIOURS: ClassVar[tuple[str, ...]] = ("actor", *POLICIES)
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        check_choice("prefill_behaviour", self.prefill_behaviour, self.BEHAVIOURS)
         if self.model.task_agnostic:
             raise ConfigError("model.task_agnostic must be false for Dreamer (imagination needs the reward head)")
 
@@ -60,9 +62,24 @@ class DreamerTrainer(WorldModelTrainer):
         return counts
 
     def behaviour_policy(self, seed: int) -> Policy:
-        if self.cfg.behaviour == "actor":
-            return dreamer_policy(self.model, self.agent, self.env)
-        return super().behaviour_policy(seed)
+        cfg = self.cfg
+        if cfg.behaviour != "actor":
+            return super().behaviour_policy(seed)
+        actor = dreamer_policy(self.model, self.agent, self.env)
+        if cfg.prefill_behaviour == "actor" or self.env_steps >= cfg.prefill:
+            return actor
+        prefill = make_policy(cfg.prefill_behaviour, self.env, seed=seed + 1)
+
+        def policy(obs: dict[str, Tensor]) -> Tensor:
+            """The prefill policy until ``prefill`` env steps are stored, then the actor; the actor filters its
+            posterior all along, fed the actions actually taken, so it starts mid-episode on a current state."""
+            action = actor(obs)
+            if self.env_steps < cfg.prefill:
+                action = prefill(obs)
+                actor.action = normalise_action(self.env, action)
+            return action
+
+        return policy
 
     def payload(self) -> dict:
         return {**super().payload(), "agent": self.agent.state_dict(), "agent_optimizer": self.agent.optimizer_state()}

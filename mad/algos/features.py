@@ -20,7 +20,7 @@ from torch.distributions import Independent
 from mad.algos.collect import ReplayWriter, normalise_action
 from mad.algos.ppo import GaussianHead
 from mad.algos.replay import ReplayConfig
-from mad.algos.world_model_trainer import build_replay, spaces_of, world_model_step
+from mad.algos.world_model_trainer import build_replay, env_spaces, world_model_step
 from mad.config import ConfigError, check_range, from_dict, to_dict
 from mad.envs.navigation import NavigationEnv
 from mad.models.distributions import symlog
@@ -67,7 +67,7 @@ class MADFeatures:
 
     def __init__(self, cfg: MADFeaturesConfig, env: NavigationEnv, seed: int, run_dir: Path):
         self.cfg, self.env, self.run_dir = cfg, env, run_dir
-        spaces = spaces_of(env)
+        spaces = env_spaces(env.cfg)
         self.trainable = not cfg.checkpoint
         if self.trainable:
             self.model = WorldModel(cfg.model, spaces).to(env.device)
@@ -156,5 +156,12 @@ class FeatureActor(nn.Module):
         self.head = GaussianHead(features + 3, actions, units, layers, init_log_std, initial_mean)
 
     def forward(self, obs: dict[str, Tensor]) -> Independent:
+        return self.head(self._inputs(obs))
+
+    def mean_action(self, obs: dict[str, Tensor]) -> Tensor:
+        return self.head.mean_action(self._inputs(obs))
+
+    @staticmethod
+    def _inputs(obs: dict[str, Tensor]) -> Tensor:
         target_velocity = symlog(obs["proprioception"][..., TARGET_VELOCITY])
-        return self.head(torch.cat([obs["features"].detach(), target_velocity], -1))
+        return torch.cat([obs["features"].detach(), target_velocity], -1)

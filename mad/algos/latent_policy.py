@@ -5,7 +5,7 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import torch
-from torch import Tensor
+from torch import Tensor, nn
 from torch.distributions import Distribution
 
 from mad.algos.collect import denormalise_action
@@ -16,7 +16,8 @@ from mad.models.world_model import WorldModel
 class LatentPolicy:
     """Carries the posterior state of ``model`` from step to step (resetting where ``obs["is_first"]``) and acts
     with ``act(features [n, F], obs) -> distribution over normalised actions``: obs -> action (m/s^2).
-    ``deterministic`` takes the mean action (evaluation), else a sample (exploration)."""
+    ``deterministic`` (evaluation) takes the posterior's latent mode and the mean action, which is exactly what an
+    exported policy computes (:mod:`mad.deploy.export`); otherwise both are sampled (exploration)."""
 
     def __init__(
         self,
@@ -32,8 +33,32 @@ class LatentPolicy:
     @torch.no_grad()
     def __call__(self, obs: dict[str, Tensor]) -> Tensor:
         embed = self.model.encode(obs["depth"], obs["proprioception"])
-        self.state, _ = self.model.rssm.obs_step(self.state, self.action, embed, obs["is_first"])
+        sample = not self.deterministic
+        self.state, _ = self.model.rssm.obs_step(self.state, self.action, embed, obs["is_first"], sample)
         policy = self.act(self.state.feature, obs)
         action = policy.mean if self.deterministic else policy.sample()
         self.action = action.clamp(-1.0, 1.0)
         return denormalise_action(self.env, self.action)
+
+
+class LatentActor(nn.Module):
+    """One interface to the actors that read a world model's features [..., F]: the Dreamer actor reads only them,
+    the MAD-PPO / MAD-SHAC actor also the target velocity of the proprioception [..., 9]
+    (``reads_proprioception``). Used for acting (:meth:`forward`) and for export (:meth:`mean_action`)."""
+
+    def __init__(self, actor: nn.Module, reads_proprioception: bool):
+        super().__init__()
+        self.actor, self.reads_proprioception = actor, reads_proprioception
+
+    def _inputs(self, feature: Tensor, proprioception: Tensor):
+        return {"features": feature, "proprioception": proprioception} if self.reads_proprioception else feature
+
+    def forward(self, feature: Tensor, proprioception: Tensor) -> Distribution:
+        return self.actor(self._inputs(feature, proprioception))
+
+    def mean_action(self, feature: Tensor, proprioception: Tensor) -> Tensor:
+        """Mean normalised action [..., A] (in [-1, 1])."""
+        return self.actor.mean_action(self._inputs(feature, proprioception))
+
+    def policy(self, model: WorldModel, env: NavigationEnv, deterministic: bool) -> LatentPolicy:
+        return LatentPolicy(model, lambda feature, obs: self(feature, obs["proprioception"]), env, deterministic)

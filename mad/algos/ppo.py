@@ -131,8 +131,11 @@ class GaussianHead(nn.Module):
         self.log_std = nn.Parameter(torch.full((actions,), init_log_std))
 
     def forward(self, x: Tensor) -> Independent:
-        mean = torch.tanh(self.net(x))
+        mean = self.mean_action(x)
         return Independent(Normal(mean, self.log_std.exp().expand_as(mean)), 1)
+
+    def mean_action(self, x: Tensor) -> Tensor:
+        return torch.tanh(self.net(x))
 
 
 class DepthActor(nn.Module):

@@ -24,7 +24,7 @@ from mad.algos.collect import Collector
 from mad.algos.replay import Replay, ReplayConfig
 from mad.algos.run import CHECKPOINT, REPLAY, prepare_run_dir, progress_postfix
 from mad.config import ConfigError, check_choice, check_range, to_dict
-from mad.envs.navigation import NavigationConfig, NavigationEnv
+from mad.envs.navigation import PROPRIOCEPTION_DIM, NavigationConfig, NavigationEnv
 from mad.envs.policies import POLICIES, Policy, make_policy
 from mad.models.reconstruction import score_world_model
 from mad.models.world_model import Spaces, WorldModel, WorldModelConfig
@@ -82,16 +82,16 @@ class WorldModelTrainConfig:
             )
 
 
-def spaces_of(env: NavigationEnv) -> Spaces:
-    """The observation and action sizes a world model for ``env`` is built for."""
-    camera = env.cfg.camera
+def env_spaces(cfg: NavigationConfig) -> Spaces:
+    """The observation and action sizes a world model for envs of ``cfg`` is built for."""
+    camera = cfg.camera
     return Spaces(
         height=camera.height,
         width=camera.width,
         max_range=float(camera.max_range),
-        sensory=env.observation_shapes["proprioception"][0],
+        sensory=PROPRIOCEPTION_DIM,
         actions=3,
-        grid_shape=env.cfg.grid.shape,
+        grid_shape=cfg.grid.shape,
     )
 
 
@@ -106,7 +106,7 @@ def evaluation_set(cfg: WorldModelTrainConfig) -> dict[str, torch.Tensor]:
     ``eval_envs`` envs (seed ``seed + 1000``) flown by the behaviour policy (``wander`` when the behaviour is a
     learning agent, so that scores stay comparable as it changes) for ``eval_steps`` steps from their reset."""
     env = NavigationEnv(dataclasses.replace(cfg.env, n_envs=cfg.eval_envs, seed=cfg.seed + 1000))
-    spaces = spaces_of(env)
+    spaces = env_spaces(env.cfg)
     replay = build_replay(cfg.eval_envs * (2 * cfg.eval_steps + 2), env, spaces)
     behaviour = cfg.behaviour if cfg.behaviour in POLICIES else "wander"
     collector = Collector(env, replay, make_policy(behaviour, env, seed=cfg.seed + 1001))
@@ -153,7 +153,7 @@ class WorldModelTrainer:
         checkpoint_path = prepare_run_dir(run_dir, cfg, resume)
         torch.manual_seed(cfg.seed)
         self.env = NavigationEnv(cfg.env)
-        self.spaces = spaces_of(self.env)
+        self.spaces = env_spaces(self.env.cfg)
         self.model = WorldModel(cfg.model, self.spaces).to(self.env.device)
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=cfg.model.lr, eps=cfg.model.eps)
         self.build_agent()

@@ -96,10 +96,18 @@ def target_velocity(position: Tensor, target: Tensor, max_speed: Tensor) -> Tens
 
 def proprioception(state: QuadState, target: Tensor, max_speed: Tensor) -> Tensor:
     """The 9-d sensory vector [v_tar, v, body z] in the local frame: [n, 9]."""
-    frame = yaw_rotation(state.heading)
     up = body_rotation(state.thrust, state.heading)[:, :, 2]
-    world = torch.stack([target_velocity(state.position, target, max_speed), state.velocity, up], 1)  # [n, 3, 3]
-    return world_to_local(world, frame).reshape(-1, PROPRIOCEPTION_DIM)
+    return local_observation(state.position, state.velocity, up, state.heading, target, max_speed)
+
+
+def local_observation(
+    position: Tensor, velocity: Tensor, up: Tensor, heading: Tensor, target: Tensor, max_speed: Tensor
+) -> Tensor:
+    """[v_tar, v, body z] [n, 9] in the local frame of ``heading`` [n, 2] from world-frame position, velocity, body z
+    axis ``up`` and target [n, 3] and the desired max speed [n]: the observation function a deployed policy
+    computes from odometry (:mod:`mad.deploy.interface`)."""
+    world = torch.stack([target_velocity(position, target, max_speed), velocity, up], 1)  # [n, 3, 3]
+    return world_to_local(world, yaw_rotation(heading)).reshape(-1, PROPRIOCEPTION_DIM)
 
 
 def navigation_reward(

@@ -108,10 +108,15 @@ def step(state: QuadState, command: Tensor, params: DynamicsParams, cfg: Dynamic
         p = p + h / 6.0 * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0])
         v = v + h / 6.0 * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1])
         a = a + h / 6.0 * (k1[2] + 2 * k2[2] + 2 * k3[2] + k4[2])
-    turned = state.heading + cfg.heading_gain * v[:, :2]
+    return QuadState(p, v, a, turn_heading(state.heading, v, cfg.heading_gain))
+
+
+def turn_heading(heading: Tensor, velocity: Tensor, gain: float) -> Tensor:
+    """The heading [n, 2] turned toward the horizontal velocity [n, 3]: ``normalise(heading + gain * v_xy)``,
+    kept where the sum cancels out (the local frame's yaw follows the flight direction)."""
+    turned = heading + gain * velocity[:, :2]
     length = torch.sqrt((turned * turned).sum(-1, keepdim=True) + 1e-12)
-    heading = torch.where(length > 1e-3, turned / length, state.heading)  # keep the heading if it cancels out
-    return QuadState(p, v, a, heading)
+    return torch.where(length > 1e-3, turned / length, heading)
 
 
 def clip_command(action_local: Tensor, params: DynamicsParams) -> Tensor:

@@ -227,3 +227,18 @@ def test_untrained_actor_starts_at_hover(tmp_path):
     mean = trainer.agent.actor(feature).mean.mean(0)
     hover = torch.tensor(hover_action(trainer.env))
     assert (mean - hover).abs().max() < 0.25, (mean, hover)
+
+
+def test_prefill_behaviour_collects_the_prefill_then_the_actor_takes_over(tmp_path):
+    """With ``prefill_behaviour=random`` (DreamerV3's uniform fill) the first ``prefill`` env steps spread over the
+    whole action box; after them the actor (hover plus small noise) collects."""
+    cfg = _config("dreamer", "prefill_behaviour=random", "prefill=160", "env_steps=320")
+    trainer = DreamerTrainer(cfg, tmp_path / "run")
+    trainer.train(progress=False)
+    actions = trainer.replay.sequences()["action"]  # [n_envs, T, 3] normalised, entry 0 of each env: zeros
+    per_env = trainer.cfg.prefill // trainer.env.n_envs
+    prefill, acting = actions[:, 1 : per_env + 1], actions[:, per_env + 2 :]
+    assert prefill.reshape(-1, 3).std(0).min() > 0.45  # uniform on [-1, 1]: 0.58 per axis
+    hover = torch.tensor(hover_action(trainer.env))
+    acting = acting.reshape(-1, 3)
+    assert (acting.mean(0) - hover).abs().max() < 0.15 and acting.std(0).max() < 0.35  # init_std 0.25
