@@ -5,11 +5,11 @@ graphs, input checks included) beside the PyTorch eager step of the same policy,
 
 For each MAD-Dreamer model preset (untrained weights of that size: latency does not depend on training) the
 policy is exported once, then each repeat times ``--calls`` calls at batch 1 after a warm-up, feeding the
-recurrent state back as onboard code does: the whole ``act`` (three graphs and the input checks), the policy
-graph's session run alone, and the PyTorch eager step of that same graph. Prints one JSON line per (preset,
-threads), ``{"bench": "deploy", ...}``, with p50 / p99 in milliseconds (medians over repeats) and the eager / ONNX
-ratio of the policy graph. The paper's onboard figure
-is about 4 ms on an Intel i7-1260P.
+recurrent state back as onboard code does: the whole ``act`` (input checks, observation function, policy graph,
+attitude setpoint) and the policy graph's session run alone, for the float32 and the int8 graph, beside the
+PyTorch eager step of the float graph. Prints one JSON line per (preset, precision, threads), ``{"bench":
+"deploy", ...}``, with p50 / p99 in milliseconds (medians over repeats) and the eager / ``act`` ratio. The
+paper's onboard figure is about 4 ms on an Intel i7-1260P.
 """
 
 from __future__ import annotations
@@ -52,16 +52,18 @@ def percentiles(seconds: list[float]) -> tuple[float, float]:
     return float(np.percentile(values, 50)), float(np.percentile(values, 99))
 
 
-def time_onnx(directory: Path, env: NavigationEnv, threads: int, calls: int) -> tuple[float, float, float, float]:
+def time_onnx(
+    directory: Path, env: NavigationEnv, threads: int, calls: int, precision: str
+) -> tuple[float, float, float, float]:
     """(p50, p99) of a whole ``act`` call, then of the policy graph's session run alone, in ms."""
-    runtime = DeployedPolicy(directory, threads=threads)
+    runtime = DeployedPolicy(directory, threads=threads, precision=precision)
     obs = env.reset()
     depth, odometry = obs["depth"].numpy(), odometry_of(env)
     target, speed = env.scene.target.numpy(), 3.0
     for _ in range(50):
         runtime.act(depth, odometry, target, speed)
     act_times, graph_times = [], []
-    session = runtime.sessions["policy"]
+    session = runtime.session
     for _ in range(calls):
         start = time.perf_counter()
         runtime.act(depth, odometry, target, speed)
@@ -111,31 +113,34 @@ def main() -> None:
         parameters = sum(p.numel() for module in used if module is not None for p in module.parameters())
         with tempfile.TemporaryDirectory() as folder:
             directory = Path(folder)
-            export_agent(model, actor, cfg.env, directory, {"preset": f"mad-dreamer/{preset}", "weights": "untrained"})
+            source = {"preset": f"mad-dreamer/{preset}", "weights": "untrained"}
+            export_agent(model, actor, cfg.env, directory, source, int8=True)
             env = NavigationEnv(dataclasses.replace(cfg.env, n_envs=1, grid_maps=False, seed=1))
             step = PolicyStep(model, actor, env.action_low[0], env.action_high[0]).eval()
             for threads in args.threads:
-                onnx = [time_onnx(directory, env, threads, args.calls) for _ in range(args.repeats)]
                 eager = [time_eager(step, env, threads, args.calls) for _ in range(args.repeats)]
-                onnx_p50, onnx_p99, graph_p50, graph_p99 = (statistics.median(r[i] for r in onnx) for i in range(4))
                 eager_p50, eager_p99 = (statistics.median(r[i] for r in eager) for i in (0, 1))
-                record = {
-                    "bench": "deploy",
-                    "preset": preset,
-                    "threads": threads,
-                    "batch": 1,
-                    "policy_parameters": parameters,
-                    "onnx_act_p50_ms": round(onnx_p50, 4),
-                    "onnx_act_p99_ms": round(onnx_p99, 4),
-                    "onnx_policy_graph_p50_ms": round(graph_p50, 4),
-                    "onnx_policy_graph_p99_ms": round(graph_p99, 4),
-                    "eager_step_p50_ms": round(eager_p50, 4),
-                    "eager_step_p99_ms": round(eager_p99, 4),
-                    "eager_over_onnx_graph_p50": round(eager_p50 / graph_p50, 2),
-                    "calls": args.calls,
-                    "repeats": args.repeats,
-                }
-                print(json.dumps(record), flush=True)
+                for precision in ("float32", "int8"):
+                    onnx = [time_onnx(directory, env, threads, args.calls, precision) for _ in range(args.repeats)]
+                    act_p50, act_p99, graph_p50, graph_p99 = (statistics.median(r[i] for r in onnx) for i in range(4))
+                    record = {
+                        "bench": "deploy",
+                        "preset": preset,
+                        "precision": precision,
+                        "threads": threads,
+                        "batch": 1,
+                        "policy_parameters": parameters,
+                        "onnx_act_p50_ms": round(act_p50, 4),
+                        "onnx_act_p99_ms": round(act_p99, 4),
+                        "onnx_policy_graph_p50_ms": round(graph_p50, 4),
+                        "onnx_policy_graph_p99_ms": round(graph_p99, 4),
+                        "eager_step_p50_ms": round(eager_p50, 4),
+                        "eager_step_p99_ms": round(eager_p99, 4),
+                        "eager_over_onnx_act_p50": round(eager_p50 / act_p50, 2),
+                        "calls": args.calls,
+                        "repeats": args.repeats,
+                    }
+                    print(json.dumps(record), flush=True)
 
 
 if __name__ == "__main__":

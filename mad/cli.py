@@ -315,19 +315,20 @@ def _add_export(commands) -> None:
         "export",
         help="export an agent as an ONNX policy",
         description="Write DIR/policy.onnx (encoders, RSSM posterior step, actor mean; recurrent state and previous "
-        "action as inputs and outputs; dynamic batch), observation.onnx (odometry -> sensory vector), setpoint.onnx "
-        "(command -> attitude quaternion and normalised thrust) and policy.json (shapes, units, frames, camera, "
-        "grid) for the MAD-Dreamer / DreamerV3 / MAD-PPO / MAD-SHAC agent of CHECKPOINT.",
+        "action as inputs and outputs; dynamic batch) and policy.json (shapes, units, frames, camera, grid, the "
+        "observation and setpoint conventions) for the MAD-Dreamer / DreamerV3 / MAD-PPO / MAD-SHAC agent of "
+        "CHECKPOINT.",
     )
     p.add_argument("checkpoint", metavar="CHECKPOINT")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    p.add_argument("--int8", action="store_true", help="also write policy_int8.onnx (int8 weights)")
     p.set_defaults(func=_cmd_export)
 
 
 def _cmd_export(args: argparse.Namespace) -> int:
     from mad.deploy.export import export_policy
 
-    manifest = export_policy(args.checkpoint, args.out)
+    manifest = export_policy(args.checkpoint, args.out, int8=args.int8)
     print(_json({"checkpoint": args.checkpoint, "manifest": str(manifest)}))
     return 0
 
@@ -343,6 +344,7 @@ def _add_fly(commands) -> None:
     p.add_argument("directory", metavar="DIR", help="a folder written by mad export")
     _add_scene_arguments(p)
     p.add_argument("--threads", type=int, default=1, help="onnxruntime threads (default: %(default)s)")
+    p.add_argument("--precision", choices=["float32", "int8"], default="float32", help="graph (default: %(default)s)")
     p.set_defaults(func=_cmd_fly)
 
 
@@ -350,7 +352,8 @@ def _cmd_fly(args: argparse.Namespace) -> int:
     from mad.deploy.fly import deployed_policy, exported_env_config
 
     env_cfg = eval_env_config(exported_env_config(args.directory), args)
-    return _score(deployed_policy(args.directory, args.threads), env_cfg, args, {"policy": args.directory})
+    policy = deployed_policy(args.directory, args.threads, args.precision)
+    return _score(policy, env_cfg, args, {"policy": args.directory, "precision": args.precision})
 
 
 def _add_eval_wm(commands) -> None:

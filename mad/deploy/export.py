@@ -1,15 +1,16 @@
-"""``mad export CHECKPOINT --out DIR``: an agent that acts on a world model's posterior (MAD-Dreamer, DreamerV3,
-MAD-PPO, MAD-SHAC) as one ONNX policy, with the flight-controller interface beside it.
+"""``mad export CHECKPOINT --out DIR [--int8]``: an agent that acts on a world model's posterior (MAD-Dreamer,
+DreamerV3, MAD-PPO, MAD-SHAC) as one ONNX policy.
 
 DIR holds
 
 - ``policy.onnx``: (depth, sensory, deter, stoch, previous_action, is_first) -> (command, action, next_deter,
-  next_stoch):
-  image and sensory encoders, the RSSM posterior step (latent *mode*, so deterministic) and the actor's mean;
-- ``observation.onnx``: odometry + target + desired max speed -> the 9-d sensory vector;
-- ``setpoint.onnx``: command + velocity + attitude + hover thrust -> attitude quaternion + normalised thrust;
+  next_stoch): image and sensory encoders, the RSSM posterior step (latent *mode*, so deterministic) and the
+  actor's mean;
+- ``policy_int8.onnx`` with ``--int8``: the same graph with int8 weights (onnxruntime dynamic quantisation), for
+  an onboard CPU where the float graph is memory-bound;
 - ``policy.json``: every input and output (shape, dtype, units, frame), the action box, the camera model and grid
-  definition the model was built for, the recurrent state sizes, and the SHA-256 of each graph.
+  definition the model was built for, the recurrent state sizes, the flight-controller interface (observation
+  function and attitude setpoint, implemented by :mod:`mad.deploy.runtime`), and the SHA-256 of each graph.
 
 Exported with torch's maintained (dynamo) exporter at opset 18, a dynamic batch dimension, weights inside the file.
 """
@@ -29,7 +30,6 @@ from torch import Tensor, nn
 from mad.algos.checkpoints import CONFIGS, load_latent_agent
 from mad.algos.latent_policy import LatentActor
 from mad.config import to_dict
-from mad.deploy.interface import Observation, Setpoint
 from mad.envs.navigation import PROPRIOCEPTION_DIM, NavigationConfig
 from mad.models.rssm import State
 from mad.models.world_model import WorldModel
@@ -38,7 +38,7 @@ from mad.utils.io import atomic_write
 
 SCHEMA = 1
 OPSET = 18
-FILES = {"policy": "policy.onnx", "observation": "observation.onnx", "setpoint": "setpoint.onnx"}
+FILES = {"float32": "policy.onnx", "int8": "policy_int8.onnx"}  # precision -> graph
 MANIFEST = "policy.json"
 SENSORY_LAYOUT = ["v_tar_x", "v_tar_y", "v_tar_z", "v_x", "v_y", "v_z", "z_body_x", "z_body_y", "z_body_z"]
 
@@ -86,7 +86,7 @@ def manifest(model: WorldModel, env: NavigationConfig, source: dict) -> dict:
         "schema": SCHEMA,
         "opset": OPSET,
         "source": {**source, "target": model.cfg.target},
-        "files": dict(FILES),
+        "files": {"float32": FILES["float32"]},
         "policy": {
             "inputs": {
                 "depth": _spec(["B", spaces.height, spaces.width], "m", "z-depth image, no return = max_range"),
@@ -103,27 +103,13 @@ def manifest(model: WorldModel, env: NavigationConfig, source: dict) -> dict:
                 "next_stoch": _spec(["B", stoch], "-", "next latent z (feed back as stoch)"),
             },
         },
-        "observation": {
-            "inputs": {
-                "position": _spec(["B", 3], "m", "world frame (z up)"),
-                "velocity": _spec(["B", 3], "m/s", "world frame"),
-                "attitude": _spec(["B", 4], "-", "unit quaternion (w, x, y, z), body (x forward, z up) to world"),
-                "target": _spec(["B", 3], "m", "world frame"),
-                "max_speed": _spec(["B"], "m/s", "desired max speed v_max of the target velocity"),
-            },
-            "outputs": {"sensory": _spec(["B", PROPRIOCEPTION_DIM], "m/s, 1", "the policy's sensory input")},
-        },
-        "setpoint": {
-            "inputs": {
-                "command": _spec(["B", 3], "m/s^2", "the policy's command"),
-                "velocity": _spec(["B", 3], "m/s", "world frame"),
-                "attitude": _spec(["B", 4], "-", "current attitude quaternion (w, x, y, z)"),
-                "hover_thrust": _spec(["B"], "-", "normalised collective thrust that holds 1 g"),
-            },
-            "outputs": {
-                "attitude_setpoint": _spec(["B", 4], "-", "attitude (w, x, y, z) with body z along the command"),
-                "thrust": _spec(["B"], "-", "normalised collective thrust in [0, 1]"),
-            },
+        "interface": {
+            "observation": "sensory = [v_tar, v, R e_z] in the local frame; v_tar = (target - p) / max(1, "
+            "|target - p| / v_max); R = the attitude's rotation; local frame = world turned about z by the heading, "
+            "the horizontal direction of R e_x (mad.deploy.runtime.odometry_observation)",
+            "setpoint": "attitude with body z along the world-frame command and body x in the vertical plane of the "
+            "heading turned toward the velocity, normalise(h + heading_gain v_xy); thrust = hover_thrust |a| / g "
+            "clipped to [0, 1] (mad.deploy.runtime.attitude_setpoint)",
         },
         "action": {"low": low, "high": high, "units": "m/s^2", "frame": "local"},
         "state": {"deter": rssm.deter, "groups": rssm.groups, "classes": rssm.classes},
@@ -136,16 +122,15 @@ def manifest(model: WorldModel, env: NavigationConfig, source: dict) -> dict:
 
 @contextmanager
 def _quiet_exporter():
-    """The exporter's notes (skipped torchvision ops, deprecations, axis renames) are not the user's concern."""
-    logger = logging.getLogger("torch.onnx")
-    level = logger.level
-    logger.setLevel(logging.ERROR)
+    """The exporter's and quantiser's notes (skipped torchvision ops, deprecations, axis renames, pre-processing
+    hints) are not the user's concern."""
+    logging.disable(logging.WARNING)
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             yield
     finally:
-        logger.setLevel(level)
+        logging.disable(logging.NOTSET)
 
 
 def _export(module: nn.Module, args: tuple, path: Path, inputs: list[str], outputs: list[str]) -> None:
@@ -166,15 +151,17 @@ def _export(module: nn.Module, args: tuple, path: Path, inputs: list[str], outpu
     atomic_write(path, lambda f: f.write(program.model_proto.SerializeToString()))
 
 
-def export_policy(checkpoint: str | Path, out_dir: str | Path) -> Path:
-    """Write ``policy.onnx``, ``observation.onnx``, ``setpoint.onnx`` and ``policy.json`` (module doc) to
-    ``out_dir`` for the agent of ``checkpoint``; returns the manifest's path."""
+def export_policy(checkpoint: str | Path, out_dir: str | Path, int8: bool = False) -> Path:
+    """Write ``policy.onnx`` (and ``policy_int8.onnx`` if ``int8``) and ``policy.json`` (module doc) to ``out_dir``
+    for the agent of ``checkpoint``; returns the manifest's path."""
     model, actor, cfg = load_latent_agent(checkpoint)
     kind = next(name for name, config in CONFIGS.items() if type(cfg) is config)
-    return export_agent(model, actor, cfg.env, out_dir, {"checkpoint": str(checkpoint), "kind": kind})
+    return export_agent(model, actor, cfg.env, out_dir, {"checkpoint": str(checkpoint), "kind": kind}, int8)
 
 
-def export_agent(model: WorldModel, actor: LatentActor, env: NavigationConfig, out_dir: str | Path, source: dict):
+def export_agent(
+    model: WorldModel, actor: LatentActor, env: NavigationConfig, out_dir: str | Path, source: dict, int8: bool = False
+) -> Path:
     """:func:`export_policy` for a world model and actor in memory, built for envs of ``env``; ``source`` goes to
     the manifest (where the weights came from)."""
     out = Path(out_dir)
@@ -192,25 +179,16 @@ def export_agent(model: WorldModel, actor: LatentActor, env: NavigationConfig, o
         torch.zeros(batch, 3),
         torch.ones(batch, dtype=torch.bool),
     )
+    graph = out / FILES["float32"]
     with torch.no_grad():
-        _export(step, example, out / FILES["policy"], list(info["policy"]["inputs"]), list(info["policy"]["outputs"]))
-        vectors = [torch.randn(batch, 3) for _ in range(3)]  # distinct tensors: the tracer merges aliased inputs
-        attitude = torch.tensor([[1.0, 0.0, 0.0, 0.0]]).repeat(batch, 1)
-        _export(
-            Observation(),
-            (*vectors[:2], attitude, vectors[2], torch.full((batch,), 3.0)),
-            out / FILES["observation"],
-            list(info["observation"]["inputs"]),
-            list(info["observation"]["outputs"]),
-        )
-        _export(
-            Setpoint(env.dynamics.gravity, env.dynamics.heading_gain),
-            (*vectors[:2], attitude, torch.full((batch,), 0.5)),
-            out / FILES["setpoint"],
-            list(info["setpoint"]["inputs"]),
-            list(info["setpoint"]["outputs"]),
-        )
-    info["sha256"] = {name: file_digest(out / file) for name, file in FILES.items()}
+        _export(step, example, graph, list(info["policy"]["inputs"]), list(info["policy"]["outputs"]))
+    if int8:
+        from onnxruntime.quantization import QuantType, quantize_dynamic
+
+        with _quiet_exporter():
+            quantize_dynamic(graph, out / FILES["int8"], weight_type=QuantType.QInt8)
+        info["files"]["int8"] = FILES["int8"]
+    info["sha256"] = {precision: file_digest(out / file) for precision, file in info["files"].items()}
     path = out / MANIFEST
     atomic_write(path, lambda f: f.write((json.dumps(info, indent=2) + "\n").encode()))
     return path

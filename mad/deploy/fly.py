@@ -13,10 +13,10 @@ from torch import Tensor
 
 from mad.config import from_dict, to_dict
 from mad.deploy.export import grid_definition
-from mad.deploy.interface import quaternion_of
 from mad.deploy.runtime import MANIFEST, DeployedPolicy, Odometry
 from mad.envs.navigation import NavigationConfig, NavigationEnv
 from mad.envs.policies import Policy
+from mad.sim.frames import body_rotation, matrix_to_quaternion
 
 
 def exported_env_config(directory: str | Path) -> NavigationConfig:
@@ -30,17 +30,19 @@ def exported_env_config(directory: str | Path) -> NavigationConfig:
 def odometry_of(env: NavigationEnv) -> Odometry:
     """What a VIO would report for the env's current states (numpy, world frame)."""
     state = env.state
-    attitude = quaternion_of(state.thrust, state.heading)
+    attitude = matrix_to_quaternion(body_rotation(state.thrust, state.heading))  # body z along the thrust
     return Odometry(state.position.cpu().numpy(), state.velocity.cpu().numpy(), attitude.cpu().numpy())
 
 
-def deployed_policy(directory: str | Path, threads: int = 1) -> Callable[[NavigationEnv], Policy]:
+def deployed_policy(
+    directory: str | Path, threads: int = 1, precision: str = "float32"
+) -> Callable[[NavigationEnv], Policy]:
     """A policy factory ``env -> policy`` flying the export in ``directory`` (checked against the env's camera and
     grid) for all of the env's vehicles at once."""
 
     def factory(env: NavigationEnv) -> Policy:
         camera, grid = to_dict(env.cfg.camera), grid_definition(env.cfg.grid)
-        runtime = DeployedPolicy(directory, threads, batch=env.n_envs, camera=camera, grid=grid)
+        runtime = DeployedPolicy(directory, threads, batch=env.n_envs, camera=camera, grid=grid, precision=precision)
 
         def policy(obs: dict[str, Tensor]) -> Tensor:
             runtime.reset(starting=obs["is_first"].cpu().numpy())

@@ -1,4 +1,4 @@
-"""Running an exported policy with onnxruntime and numpy alone (no PyTorch), as onboard code would.
+"""Running an exported policy with onnxruntime, numpy and numba alone (no PyTorch), as onboard code would.
 
 ``DeployedPolicy(DIR)`` loads what ``mad export`` wrote (checking the manifest, the file hashes and, if given, the
 camera and grid the caller feeds it), carries the recurrent state and the previous action, and maps one depth
@@ -15,9 +15,11 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
+import numba
 import numpy as np
 
 MANIFEST = "policy.json"
@@ -56,6 +58,7 @@ class DeployedPolicy:
         batch: int = 1,
         camera: dict | None = None,
         grid: dict | None = None,
+        precision: str = "float32",
     ):
         import onnxruntime
 
@@ -72,19 +75,20 @@ class DeployedPolicy:
         options.intra_op_num_threads = threads
         options.inter_op_num_threads = 1
         options.execution_mode = onnxruntime.ExecutionMode.ORT_SEQUENTIAL
-        self.sessions = {}
-        for name, file in self.manifest["files"].items():
-            self.sessions[name] = onnxruntime.InferenceSession(
-                str(self.directory / file), options, providers=["CPUExecutionProvider"]
-            )
+        if precision not in self.manifest["files"]:
+            listed = ", ".join(self.manifest["files"])
+            raise PolicyInputError(f"precision={precision!r} is not in this export; it has {listed}")
+        self.precision = precision
+        path = self.directory / self.manifest["files"][precision]
+        self.session = onnxruntime.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
         camera_def = self.manifest["camera"]
         self.image_shape = (int(camera_def["height"]), int(camera_def["width"]))
         self.max_range = float(camera_def["max_range"])
-        depth_input = self.sessions["policy"].get_inputs()[0]
+        depth_input = self.session.get_inputs()[0]
         if list(depth_input.shape[1:]) != list(self.image_shape):
             raise PolicyInputError(
-                f"{self.directory / self.manifest['files']['policy']} takes depth images of {depth_input.shape[1:]}, "
-                f"its manifest says {list(self.image_shape)}: the files come from different exports"
+                f"{path} takes depth images of {depth_input.shape[1:]}, its manifest says {list(self.image_shape)}: "
+                "the files come from different exports"
             )
         state = self.manifest["state"]
         self.deter_size, self.stoch_size = int(state["deter"]), int(state["groups"]) * int(state["classes"])
@@ -110,17 +114,8 @@ class DeployedPolicy:
 
     # ------------------------------------------------------------------------------------------------- act
     def observe(self, odometry: Odometry, target, max_speed) -> np.ndarray:
-        """The 9-d sensory vector [B, 9] the policy reads (``observation.onnx``)."""
-        b = self.batch
-        position = _vector("odometry.position", odometry.position, (b, 3))
-        velocity = _vector("odometry.velocity", odometry.velocity, (b, 3))
-        attitude = _quaternion("odometry.attitude", odometry.attitude, b)
-        target = _vector("target", target, (b, 3))
-        speed = _vector("max_speed", np.broadcast_to(np.asarray(max_speed, np.float32), (b,)), (b,))
-        if (speed <= 0.0).any():
-            raise PolicyInputError(f"max_speed must be positive (m/s), got {speed.min():g}")
-        feed = {"position": position, "velocity": velocity, "attitude": attitude, "target": target, "max_speed": speed}
-        return self.sessions["observation"].run(None, feed)[0]
+        """The 9-d sensory vector [B, 9] the policy reads (:func:`odometry_observation`)."""
+        return odometry_observation(*self._checked(odometry, target, max_speed))
 
     def act(self, depth, odometry: Odometry, target, max_speed) -> Setpoint:
         """One control step for ``B`` vehicles: ``depth`` [B, H, W] (m, z-depth; values past the camera range are
@@ -130,26 +125,139 @@ class DeployedPolicy:
         if (depth < 0.0).any():
             raise PolicyInputError(f"depth must be >= 0 m (z-depth up to {self.max_range:g} m), got {depth.min():g}")
         depth = np.minimum(depth, np.float32(self.max_range))
-        sensory = self.observe(odometry, target, max_speed)
+        position, velocity, attitude, target, speed = self._checked(odometry, target, max_speed)
         feed = {
             "depth": depth,
-            "sensory": sensory,
+            "sensory": odometry_observation(position, velocity, attitude, target, speed),
             "deter": self.deter,
             "stoch": self.stoch,
             "previous_action": self.previous_action,
             "is_first": self.is_first,
         }
-        command, action, self.deter, self.stoch = self.sessions["policy"].run(None, feed)
+        command, action, self.deter, self.stoch = self.session.run(None, feed)
         self.previous_action = action
         self.is_first = np.zeros(self.batch, np.bool_)
-        setpoint = {
-            "command": command,
-            "velocity": np.asarray(odometry.velocity, np.float32),
-            "attitude": _quaternion("odometry.attitude", odometry.attitude, self.batch),
-            "hover_thrust": np.full(self.batch, self.hover_thrust, np.float32),
-        }
-        attitude, thrust = self.sessions["setpoint"].run(None, setpoint)
-        return Setpoint(command, attitude, thrust)
+        dynamics = self.manifest["dynamics"]
+        quaternion, thrust = attitude_setpoint(
+            command, velocity, attitude, self.hover_thrust, dynamics["gravity"], dynamics["heading_gain"]
+        )
+        return Setpoint(command, quaternion, thrust)
+
+    def _checked(self, odometry: Odometry, target, max_speed) -> tuple[np.ndarray, ...]:
+        b = self.batch
+        position = _vector("odometry.position", odometry.position, (b, 3))
+        velocity = _vector("odometry.velocity", odometry.velocity, (b, 3))
+        attitude = _quaternion("odometry.attitude", odometry.attitude, b)
+        target = _vector("target", target, (b, 3))
+        speed = _vector("max_speed", np.broadcast_to(np.asarray(max_speed, np.float32), (b,)), (b,))
+        if (speed <= 0.0).any():
+            raise PolicyInputError(f"max_speed must be positive (m/s), got {speed.min():g}")
+        return position, velocity, attitude, target, speed
+
+
+# ------------------------------------------------------------------------------ flight-controller interface
+# Ports of the simulator's frames (mad.sim.frames, envs.navigation.local_observation), pinned to them by tests.
+# Compiled per-vehicle loops: numpy calls cost microseconds each on arrays this small, which at batch 1 would add
+# more than the policy graph itself.
+@numba.njit(cache=True)
+def _axes(q) -> tuple:
+    """(body x, body z) of one unit quaternion (w, x, y, z) in the world frame: the rotation's first and last
+    columns."""
+    w, x, y, z = q[0], q[1], q[2], q[3]
+    body_x = (1 - 2 * (y * y + z * z), 2 * (x * y + w * z), 2 * (x * z - w * y))
+    body_z = (2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y))
+    return body_x, body_z
+
+
+@numba.njit(cache=True)
+def _heading(body_x) -> tuple:
+    """Unit horizontal heading (the local frame's x axis): the horizontal direction of body x."""
+    length = max(math.sqrt(body_x[0] * body_x[0] + body_x[1] * body_x[1]), 1e-12)
+    return body_x[0] / length, body_x[1] / length
+
+
+@numba.njit(cache=True)
+def _observe(position, velocity, attitude, target, max_speed, out) -> None:
+    for i in range(position.shape[0]):
+        body_x, body_z = _axes(attitude[i])
+        c, s = _heading(body_x)
+        offset = target[i] - position[i]
+        scale = max(math.sqrt((offset * offset).sum()) / max_speed[i], 1.0)
+        _to_local(c, s, offset[0] / scale, offset[1] / scale, offset[2] / scale, out[i, 0:3])
+        _to_local(c, s, velocity[i, 0], velocity[i, 1], velocity[i, 2], out[i, 3:6])
+        _to_local(c, s, body_z[0], body_z[1], body_z[2], out[i, 6:9])
+
+
+@numba.njit(cache=True)
+def _to_local(c, s, x, y, z, out) -> None:
+    """A world vector into the local frame of heading (c, s) (a rotation about z), written to ``out`` [3]."""
+    out[0] = c * x + s * y
+    out[1] = c * y - s * x
+    out[2] = z
+
+
+@numba.njit(cache=True)
+def _setpoint(command, velocity, attitude, hover_thrust, gravity, heading_gain, quaternion, thrust) -> None:
+    for i in range(command.shape[0]):
+        c, s = _heading(_axes(attitude[i])[0])
+        world = np.array([c * command[i, 0] - s * command[i, 1], s * command[i, 0] + c * command[i, 1], command[i, 2]])
+        hx, hy = c + heading_gain * velocity[i, 0], s + heading_gain * velocity[i, 1]
+        length = math.sqrt(hx * hx + hy * hy)
+        if length > 1e-3:
+            c, s = hx / length, hy / length
+        magnitude = math.sqrt((world * world).sum())
+        z_body = world / max(magnitude, 1e-12)
+        along = c * z_body[0] + s * z_body[1]
+        x_body = np.array([z_body[2] * c, z_body[2] * s, -along])
+        x_body = x_body / max(math.sqrt((x_body * x_body).sum()), 1e-12)
+        y_body = np.cross(z_body, x_body)
+        m = np.empty((3, 3))
+        m[:, 0], m[:, 1], m[:, 2] = x_body, y_body, z_body
+        quaternion[i] = _quaternion_of(m)
+        thrust[i] = min(max(hover_thrust * magnitude / gravity, 0.0), 1.0)
+
+
+@numba.njit(cache=True)
+def _quaternion_of(m):
+    """Unit quaternion (w, x, y, z), ``w >= 0``, of a rotation matrix (Shepperd's method: the candidate row with
+    the largest diagonal term, best conditioned)."""
+    trace = m[0, 0] + m[1, 1] + m[2, 2]
+    diagonal = (trace, m[0, 0], m[1, 1], m[2, 2])
+    best = 0
+    for k in range(1, 4):
+        if diagonal[k] > diagonal[best]:
+            best = k
+    d21, d02, d10 = m[2, 1] - m[1, 2], m[0, 2] - m[2, 0], m[1, 0] - m[0, 1]
+    s01, s02, s12 = m[0, 1] + m[1, 0], m[0, 2] + m[2, 0], m[1, 2] + m[2, 1]
+    if best == 0:
+        q = np.array([1 + trace, d21, d02, d10])
+    elif best == 1:
+        q = np.array([d21, 1 + 2 * m[0, 0] - trace, s01, s02])
+    elif best == 2:
+        q = np.array([d02, s01, 1 + 2 * m[1, 1] - trace, s12])
+    else:
+        q = np.array([d10, s02, s12, 1 + 2 * m[2, 2] - trace])
+    q = q / math.sqrt((q * q).sum())
+    return -q if q[0] < 0 else q
+
+
+def odometry_observation(position, velocity, attitude, target, max_speed) -> np.ndarray:
+    """The policy's 9-d sensory vector [B, 9] from float32 [B, 3] / [B, 4] / [B] arrays: ``[v_tar, v, body z]`` in
+    the local frame, ``v_tar = (target - p) / max(1, |target - p| / v_max)`` (paper eq. 2)."""
+    out = np.empty((position.shape[0], 9), np.float32)
+    _observe(position, velocity, attitude, target, max_speed, out)
+    return out
+
+
+def attitude_setpoint(command, velocity, attitude, hover_thrust: float, gravity: float, heading_gain: float):
+    """(attitude quaternion [B, 4], normalised thrust [B]) for the local-frame thrust-acceleration ``command``
+    [B, 3]: body z along the world-frame command, body x in the vertical plane of the heading turned toward the
+    velocity as the simulator turns it (``normalise(h + gain v_xy)``), ``thrust = hover_thrust |a| / g`` in [0, 1]."""
+    batch = command.shape[0]
+    quaternion, thrust = np.empty((batch, 4), np.float32), np.empty(batch, np.float32)
+    arrays = (np.asarray(a, np.float32) for a in (command, velocity, attitude))
+    _setpoint(*arrays, float(hover_thrust), float(gravity), float(heading_gain), quaternion, thrust)
+    return quaternion, thrust
 
 
 # --------------------------------------------------------------------------------------------- validation
@@ -217,7 +325,7 @@ def _vector(name: str, value, shape: tuple[int, ...]) -> np.ndarray:
 
 def _quaternion(name: str, value, batch: int) -> np.ndarray:
     q = _vector(name, value, (batch, 4))
-    norm = np.linalg.norm(q, axis=-1)
+    norm = np.sqrt((q * q).sum(-1))
     if (np.abs(norm - 1.0) > 1e-3).any():
         raise PolicyInputError(
             f"{name} must be unit quaternions (w, x, y, z), got norms from {norm.min():g} to {norm.max():g}"

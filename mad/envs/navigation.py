@@ -105,7 +105,7 @@ def local_observation(
 ) -> Tensor:
     """[v_tar, v, body z] [n, 9] in the local frame of ``heading`` [n, 2] from world-frame position, velocity, body z
     axis ``up`` and target [n, 3] and the desired max speed [n]: the observation function a deployed policy
-    computes from odometry (:mod:`mad.deploy.interface`)."""
+    computes from odometry (ported in :mod:`mad.deploy.runtime`)."""
     world = torch.stack([target_velocity(position, target, max_speed), velocity, up], 1)  # [n, 3, 3]
     return world_to_local(world, yaw_rotation(heading)).reshape(-1, PROPRIOCEPTION_DIM)
 

@@ -1,5 +1,6 @@
-"""ONNX export and the onnxruntime runtime: closed-loop parity with the PyTorch agent, the interface graphs against
-the simulator's own observation and attitude, clear refusals of bad inputs, and ``mad fly`` through the CLI."""
+"""ONNX export and the onnxruntime runtime: closed-loop parity with the PyTorch agent, the runtime's observation
+function and attitude setpoint against the simulator's own frames, clear refusals of bad inputs, and ``mad fly``
+through the CLI."""
 
 from __future__ import annotations
 
@@ -18,11 +19,10 @@ from mad.algos.run import CHECKPOINT
 from mad.config import load_config, to_dict
 from mad.deploy.export import FILES, MANIFEST, PolicyStep, export_policy
 from mad.deploy.fly import odometry_of
-from mad.deploy.interface import quaternion_of
-from mad.deploy.runtime import DeployedPolicy, Odometry, PolicyInputError
+from mad.deploy.runtime import DeployedPolicy, Odometry, PolicyInputError, attitude_setpoint
 from mad.envs.navigation import NavigationEnv, proprioception
 from mad.sim.dynamics import QuadState
-from mad.sim.frames import quaternion_to_matrix
+from mad.sim.frames import body_rotation, matrix_to_quaternion, quaternion_to_matrix
 
 pytest.importorskip("onnxruntime")
 
@@ -39,8 +39,12 @@ def exported(tmp_path_factory):
     """A tiny MAD-Dreamer with a few hundred updates (so its state and actions vary), exported."""
     root = tmp_path_factory.mktemp("export")
     checkpoint = _train("mad-dreamer", root / "run", ["env_steps=400", "prefill=200"])
-    export_policy(checkpoint, root / "policy")
+    export_policy(checkpoint, root / "policy", int8=True)
     return checkpoint, root / "policy"
+
+
+def _quaternion(thrust, heading):
+    return matrix_to_quaternion(body_rotation(thrust, heading))
 
 
 def _env(checkpoint, n_envs: int, **changes) -> NavigationEnv:
@@ -56,15 +60,19 @@ def test_onnx_policy_matches_pytorch_over_a_closed_loop(exported, batch):
     env = _env(checkpoint, batch)
     step = PolicyStep(model, actor, env.action_low[0], env.action_high[0]).eval()
     runtime = DeployedPolicy(directory, batch=batch)
+    quantised = DeployedPolicy(directory, batch=batch, precision="int8")
     rssm = model.rssm
     deter, stoch = torch.zeros(batch, rssm.deter), torch.zeros(batch, rssm.groups * rssm.classes)
     action, is_first = torch.zeros(batch, 3), torch.ones(batch, dtype=torch.bool)
-    obs, worst, ends = env.reset(), 0.0, 0
+    obs, worst, int8_worst, ends = env.reset(), 0.0, 0.0, 0
     for _ in range(100):
         odometry = odometry_of(env)
         target, speed = env.scene.target.numpy(), env.max_speed.numpy()
         runtime.reset(starting=is_first.numpy())
+        quantised.reset(starting=is_first.numpy())
         setpoint = runtime.act(obs["depth"].numpy(), odometry, target, speed)
+        int8 = quantised.act(obs["depth"].numpy(), odometry, target, speed)
+        int8_worst = max(int8_worst, float(np.abs(int8.acceleration - setpoint.acceleration).max()))
         with torch.no_grad():
             command, action, deter, stoch = step(obs["depth"], obs["proprioception"], deter, stoch, action, is_first)
         worst = max(worst, float((torch.from_numpy(setpoint.acceleration) - command).abs().max()))
@@ -73,6 +81,8 @@ def test_onnx_policy_matches_pytorch_over_a_closed_loop(exported, batch):
         ends += int(is_first.sum())
     assert worst <= 1e-5, worst
     assert float(command.abs().max()) > 0.0
+    assert int8_worst < 1.0, int8_worst  # int8 weights: within 1 m/s^2 of the float graph (range 40 m/s^2)
+    print(f"batch {batch}: float32 max |diff| {worst:.2e} m/s^2, int8 {int8_worst:.3f} m/s^2, {ends} episode ends")
 
 
 def test_observation_graph_is_the_simulators_proprioception(exported):
@@ -89,36 +99,36 @@ def test_observation_graph_is_the_simulators_proprioception(exported):
     speed = 1.0 + 5 * torch.rand(64, generator=g)
     state = QuadState(position, velocity, thrust, heading)
     expected = proprioception(state, target, speed)
-    odometry = Odometry(position.numpy(), velocity.numpy(), quaternion_of(thrust, heading).numpy())
+    odometry = Odometry(position.numpy(), velocity.numpy(), _quaternion(thrust, heading).numpy())
     sensory = runtime.observe(odometry, target.numpy(), speed.numpy())
     np.testing.assert_allclose(sensory, expected.numpy(), atol=1e-5)
 
 
-def test_setpoint_points_body_z_along_the_command(exported):
+def test_setpoint_points_body_z_along_the_command():
     """The attitude setpoint's body z is the world-frame command's direction (command given in the heading frame
-    of the current attitude); the thrust is hover_thrust * |a| / g; hovering keeps the heading."""
-    _, directory = exported
-    runtime = DeployedPolicy(directory, batch=3, hover_thrust=0.4)
-    angle = torch.tensor([0.0, 1.0, -2.5])
+    of the current attitude), its body x lies in the vertical plane of the heading turned toward the velocity (the
+    simulator's frame: the quaternion equals the sim's ``body_rotation``), and the thrust is hover * |a| / g."""
+    g = torch.Generator().manual_seed(1)
+    angle = torch.rand(32, generator=g) * 2 * math.pi
     heading = torch.stack([angle.cos(), angle.sin()], -1)
-    attitude = quaternion_of(torch.tensor([[0.0, 0.0, 9.81]] * 3), heading).numpy()
-    command = np.array([[0.0, 0.0, 9.81], [3.0, 0.0, 9.81], [0.0, -4.0, 12.0]], np.float32)
-    velocity = np.zeros((3, 3), np.float32)
-    feed = {"command": command, "velocity": velocity, "attitude": attitude, "hover_thrust": np.full(3, 0.4, np.float32)}
-    quaternion, thrust = runtime.sessions["setpoint"].run(None, feed)
-    body = quaternion_to_matrix(torch.from_numpy(quaternion))
+    thrust = torch.randn(32, 3, generator=g) * 3
+    thrust[:, 2] = 2.0 + 15 * torch.rand(32, generator=g)
+    attitude = _quaternion(thrust, heading)
+    command = torch.randn(32, 3, generator=g) * 4
+    command[:, 2] = 1.0 + 20 * torch.rand(32, generator=g)
+    velocity = torch.randn(32, 3, generator=g) * 3
+    quaternion, normalised = attitude_setpoint(command.numpy(), velocity.numpy(), attitude.numpy(), 0.4, 9.81, 0.1)
     c, s = angle.cos(), angle.sin()
     world = torch.stack(
-        [
-            c * torch.from_numpy(command[:, 0]) - s * torch.from_numpy(command[:, 1]),
-            s * torch.from_numpy(command[:, 0]) + c * torch.from_numpy(command[:, 1]),
-            torch.from_numpy(command[:, 2]),
-        ],
-        -1,
+        [c * command[:, 0] - s * command[:, 1], s * command[:, 0] + c * command[:, 1], command[:, 2]], -1
     )
+    turned = heading + 0.1 * velocity[:, :2]
+    turned = turned / turned.norm(dim=-1, keepdim=True)
+    np.testing.assert_allclose(quaternion, _quaternion(world, turned).numpy(), atol=1e-5)
+    body = quaternion_to_matrix(torch.from_numpy(quaternion))
     np.testing.assert_allclose(body[:, :, 2].numpy(), (world / world.norm(dim=-1, keepdim=True)).numpy(), atol=1e-5)
-    np.testing.assert_allclose(thrust, 0.4 * np.linalg.norm(command, axis=-1) / 9.81, rtol=1e-5)
-    np.testing.assert_allclose(quaternion[0], attitude[0], atol=1e-6)  # hover: the same attitude
+    expected = np.clip(0.4 * world.norm(dim=-1).numpy() / 9.81, 0.0, 1.0)
+    np.testing.assert_allclose(normalised, expected, rtol=1e-5)
 
 
 def test_runtime_refuses_bad_inputs_with_clear_messages(exported, tmp_path):
@@ -143,6 +153,8 @@ def test_runtime_refuses_bad_inputs_with_clear_messages(exported, tmp_path):
         runtime.act(depth, odometry, target, -1.0)
     with pytest.raises(PolicyInputError, match=r"hover_thrust=1.5 must lie in \(0, 1\]"):
         DeployedPolicy(directory, hover_thrust=1.5)
+    with pytest.raises(PolicyInputError, match="precision='float16' is not in this export"):
+        DeployedPolicy(directory, precision="float16")
     with pytest.raises(FileNotFoundError, match=r"policy\.json is missing"):
         DeployedPolicy(tmp_path / "nowhere")
     camera = {**to_dict(env.cfg.camera), "width": 64}
@@ -153,10 +165,10 @@ def test_runtime_refuses_bad_inputs_with_clear_messages(exported, tmp_path):
         DeployedPolicy(directory, grid=grid)
     tampered = tmp_path / "tampered"
     shutil.copytree(directory, tampered)
-    (tampered / FILES["policy"]).write_bytes((tampered / FILES["policy"]).read_bytes() + b"\0")
+    (tampered / FILES["float32"]).write_bytes((tampered / FILES["float32"]).read_bytes() + b"\0")
     with pytest.raises(PolicyInputError, match="does not match its SHA-256"):
         DeployedPolicy(tampered)
-    (tampered / FILES["policy"]).unlink()
+    (tampered / FILES["float32"]).unlink()
     with pytest.raises(FileNotFoundError, match=r"policy\.onnx is missing"):
         DeployedPolicy(tampered)
 
@@ -165,6 +177,7 @@ def test_manifest_describes_the_interface(exported):
     _, directory = exported
     manifest = json.loads((directory / MANIFEST).read_text())
     assert manifest["opset"] >= 18 and manifest["source"]["kind"] == "dreamer"
+    assert manifest["files"] == {"float32": "policy.onnx", "int8": "policy_int8.onnx"}
     assert manifest["policy"]["inputs"]["depth"]["shape"] == ["B", 18, 32]
     assert manifest["grid"]["shape"] == [20, 20, 10] and manifest["grid"]["voxel_size"] == 0.4
     assert manifest["action"] == {
