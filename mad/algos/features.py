@@ -96,7 +96,7 @@ class MADFeatures:
     def observe(self, obs: dict[str, Tensor]) -> Tensor:
         """Advance the posterior with ``obs`` (resetting where an episode starts): features [n_envs, F]."""
         embed = self.model.encode(obs["depth"].detach(), obs["proprioception"].detach())
-        self.state, _ = self.model.rssm.obs_step(self.state, self.action, embed, self.is_first)
+        self.state = self.model.rssm.posterior_step(self.state, self.action, embed, self.is_first)
         return self.state.feature
 
     def record(self, action: Tensor, obs: dict[str, Tensor], reward: Tensor, terminated: Tensor, info: dict) -> None:

@@ -34,7 +34,7 @@ class LatentPolicy:
     def __call__(self, obs: dict[str, Tensor]) -> Tensor:
         embed = self.model.encode(obs["depth"], obs["proprioception"])
         sample = not self.deterministic
-        self.state, _ = self.model.rssm.obs_step(self.state, self.action, embed, obs["is_first"], sample)
+        self.state = self.model.rssm.posterior_step(self.state, self.action, embed, obs["is_first"], sample)
         policy = self.act(self.state.feature, obs)
         action = policy.mean if self.deterministic else policy.sample()
         self.action = action.clamp(-1.0, 1.0)

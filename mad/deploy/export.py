@@ -60,7 +60,7 @@ class PolicyStep(nn.Module):
         latent = stoch.unflatten(-1, (rssm.groups, rssm.classes))
         state = State(deter, latent, latent)  # the logits of the previous step are not used by the next one
         embed = self.model.encode(depth, sensory)
-        posterior, _ = rssm.obs_step(state, previous_action, embed, is_first, sample=False)
+        posterior = rssm.posterior_step(state, previous_action, embed, is_first, sample=False)
         action = self.actor.mean_action(posterior.feature, sensory).clamp(-1.0, 1.0)
         command = self.action_low + (action + 1.0) * 0.5 * (self.action_high - self.action_low)
         return command, action, posterior.deter, posterior.stoch.flatten(-2)

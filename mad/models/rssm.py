@@ -81,10 +81,13 @@ class RSSM(nn.Module):
     def _latent(self, logits: Tensor, sample: bool) -> Tensor:
         return categorical_sample(logits, self.unimix) if sample else categorical_mode(logits)
 
+    def _sequence(self, state: State, action: Tensor) -> Tensor:
+        """The sequence model ``h_t = f(h, z, a)``: the next deterministic state [..., D]."""
+        return self.cell(self.inputs(torch.cat([state.stoch.flatten(-2), action], -1)), state.deter)
+
     def img_step(self, state: State, action: Tensor, sample: bool = True) -> State:
         """Prior step: ``h_t = f(h, z, a)``, ``z_t ~ p(z | h_t)``."""
-        x = self.inputs(torch.cat([state.stoch.flatten(-2), action], -1))
-        deter = self.cell(x, state.deter)
+        deter = self._sequence(state, action)
         logits = self._logits(self.prior_head, deter)
         return State(deter, self._latent(logits, sample), logits)
 
@@ -92,11 +95,22 @@ class RSSM(nn.Module):
         self, state: State, action: Tensor, embed: Tensor, is_first: Tensor, sample: bool = True
     ) -> tuple[State, State]:
         """(posterior, prior) of one step; ``is_first`` [B] bool resets the state and action before it."""
-        keep = (~is_first).to(embed.dtype)[:, None]
-        state = State(state.deter * keep, state.stoch * keep[..., None], state.logits)
-        prior = self.img_step(state, action * keep, sample)
-        logits = self._logits(self.posterior_head, torch.cat([prior.deter, embed], -1))
-        return State(prior.deter, self._latent(logits, sample), logits), prior
+        state, action = self._reset(state, action, is_first)
+        prior = self.img_step(state, action, sample)
+        return self._posterior(prior.deter, embed, sample), prior
+
+    def posterior_step(self, state: State, action: Tensor, embed: Tensor, is_first: Tensor, sample: bool = True):
+        """The posterior of :meth:`obs_step` without computing the prior (acting, and exported policies)."""
+        state, action = self._reset(state, action, is_first)
+        return self._posterior(self._sequence(state, action), embed, sample)
+
+    def _reset(self, state: State, action: Tensor, is_first: Tensor) -> tuple[State, Tensor]:
+        keep = (~is_first).to(action.dtype)[:, None]
+        return State(state.deter * keep, state.stoch * keep[..., None], state.logits), action * keep
+
+    def _posterior(self, deter: Tensor, embed: Tensor, sample: bool) -> State:
+        logits = self._logits(self.posterior_head, torch.cat([deter, embed], -1))
+        return State(deter, self._latent(logits, sample), logits)
 
     def observe(
         self, embed: Tensor, action: Tensor, is_first: Tensor, state: State | None = None, sample: bool = True

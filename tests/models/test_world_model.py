@@ -216,3 +216,18 @@ def test_conv_grid_head_lays_levels_out_like_the_grid():
     level = torch.arange(120) % shape[2]
     for m in range(2):
         assert torch.equal(logits[:, m], (m * shape[2] + level).float().expand(3, -1))
+
+
+def test_posterior_step_is_the_posterior_of_obs_step():
+    """Acting skips the prior head; the posterior (with resets where is_first) is the one training filters."""
+    model = WorldModel(TINY, SPACES)
+    batch = _batch(b=3, t=5)
+    batch["is_first"][1, 2] = True
+    state = model.rssm.initial(3, "cpu")
+    acting = model.rssm.initial(3, "cpu")
+    embed = model.encode(batch["depth"], batch["proprioception"])
+    for t in range(5):
+        args = (batch["action"][:, t], embed[:, t], batch["is_first"][:, t])
+        state, _ = model.rssm.obs_step(state, *args, sample=False)
+        acting = model.rssm.posterior_step(acting, *args, sample=False)
+        assert torch.equal(state.deter, acting.deter) and torch.equal(state.stoch, acting.stoch)
