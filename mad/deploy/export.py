@@ -33,6 +33,7 @@ from mad.config import to_dict
 from mad.envs.navigation import PROPRIOCEPTION_DIM, NavigationConfig
 from mad.models.rssm import State
 from mad.models.world_model import WorldModel
+from mad.sim.dynamics import action_box
 from mad.sim.gridmap import GridConfig
 from mad.utils.io import atomic_write
 
@@ -79,8 +80,7 @@ def manifest(model: WorldModel, env: NavigationConfig, source: dict) -> dict:
     """The ``policy.json`` description of an export (hashes are added by :func:`export_policy`)."""
     rssm, spaces, dynamics = model.rssm, model.spaces, env.dynamics
     stoch = rssm.groups * rssm.classes
-    low = [-dynamics.max_acc_xy, -dynamics.max_acc_xy, 0.0]
-    high = [dynamics.max_acc_xy, dynamics.max_acc_xy, dynamics.max_acc_z]
+    low, high = action_box(dynamics)
     local = "local frame: world rotated about z by the heading (the horizontal direction of body x), z up"
     return {
         "schema": SCHEMA,

@@ -4,7 +4,6 @@ go in, the runtime's command comes out; no PyTorch model is in the loop."""
 
 from __future__ import annotations
 
-import json
 from collections.abc import Callable
 from pathlib import Path
 
@@ -13,7 +12,7 @@ from torch import Tensor
 
 from mad.config import from_dict, to_dict
 from mad.deploy.export import grid_definition
-from mad.deploy.runtime import MANIFEST, DeployedPolicy, Odometry
+from mad.deploy.runtime import DeployedPolicy, Odometry, read_manifest
 from mad.envs.navigation import NavigationConfig, NavigationEnv
 from mad.envs.policies import Policy
 from mad.sim.frames import body_rotation, matrix_to_quaternion
@@ -21,10 +20,7 @@ from mad.sim.frames import body_rotation, matrix_to_quaternion
 
 def exported_env_config(directory: str | Path) -> NavigationConfig:
     """The training env config stored in an export's manifest."""
-    path = Path(directory) / MANIFEST
-    if not path.is_file():
-        raise FileNotFoundError(f"no exported policy in {str(directory)!r}: {MANIFEST} is missing (run mad export)")
-    return from_dict(NavigationConfig, json.loads(path.read_text())["env"])
+    return from_dict(NavigationConfig, read_manifest(directory)["env"])
 
 
 def odometry_of(env: NavigationEnv) -> Odometry:

@@ -63,7 +63,7 @@ class DeployedPolicy:
         import onnxruntime
 
         self.directory = Path(directory)
-        self.manifest = _read_manifest(self.directory)
+        self.manifest = read_manifest(self.directory)
         _check_integer("threads", threads, 1, 256)
         if not 0.0 < float(hover_thrust) <= 1.0:
             raise PolicyInputError(f"hover_thrust={hover_thrust!r} must lie in (0, 1] (normalised thrust at hover)")
@@ -261,7 +261,9 @@ def attitude_setpoint(command, velocity, attitude, hover_thrust: float, gravity:
 
 
 # --------------------------------------------------------------------------------------------- validation
-def _read_manifest(directory: Path) -> dict:
+def read_manifest(directory: str | Path) -> dict:
+    """The manifest of an export in ``directory``, checked: schema, every graph present, every SHA-256 matching."""
+    directory = Path(directory)
     path = directory / MANIFEST
     if not path.is_file():
         raise FileNotFoundError(f"no exported policy in {str(directory)!r}: {MANIFEST} is missing (run mad export)")

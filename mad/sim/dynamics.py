@@ -41,6 +41,12 @@ class DynamicsConfig:
         check_range("dynamics.heading_gain", self.heading_gain, 0.0, 100.0)
 
 
+def action_box(cfg: DynamicsConfig) -> tuple[list[float], list[float]]:
+    """(low, high) of the local-frame thrust-acceleration command (m/s^2): horizontal +- max_acc_xy, vertical in
+    [0, max_acc_z] (thrust never points down)."""
+    return [-cfg.max_acc_xy, -cfg.max_acc_xy, 0.0], [cfg.max_acc_xy, cfg.max_acc_xy, cfg.max_acc_z]
+
+
 @dataclass
 class DynamicsParams:
     """Per-env physical parameters (domain randomisation)."""
@@ -55,8 +61,7 @@ class DynamicsParams:
         def uniform(bounds: tuple[float, float]) -> Tensor:
             return bounds[0] + (bounds[1] - bounds[0]) * torch.rand(n, generator=generator, device=device)
 
-        low = torch.tensor([-cfg.max_acc_xy, -cfg.max_acc_xy, 0.0], device=device).expand(n, 3).clone()
-        high = torch.tensor([cfg.max_acc_xy, cfg.max_acc_xy, cfg.max_acc_z], device=device).expand(n, 3).clone()
+        low, high = (torch.tensor(bound, device=device).expand(n, 3).clone() for bound in action_box(cfg))
         return DynamicsParams(uniform(cfg.drag_range), uniform(cfg.lag_range), low, high)
 
 
