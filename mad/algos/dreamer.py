@@ -218,13 +218,18 @@ class ActorCritic(nn.Module):
     def update(self, model: WorldModel, start: State) -> dict[str, Tensor]:
         """One actor and one critic step on rollouts imagined from ``start`` [B]; the world model is not trained
         (its parameters get no gradient from here)."""
-        cfg = self.cfg
         with torch.no_grad():
             states, actions = self.imagine(model, start.detach())
             feature = states.feature  # [B, H + 1, F]
             heads = model.decode(feature[:, 1:], ("reward", "continuation"))
-            reward = heads["reward"]
-            continuation = heads["continuation"]
+        return self.learn(feature, actions, heads["reward"], heads["continuation"])
+
+    def learn(self, feature: Tensor, actions: Tensor, reward: Tensor, continuation: Tensor) -> dict[str, Tensor]:
+        """One actor and one critic step on trajectories from anywhere (imagined, or a simulator's in the tests):
+        ``feature`` [B, H + 1, F] of the states s_0..s_H, ``actions`` [B, H] sampled from the actor in s_0..s_{H-1},
+        ``reward`` / ``continuation`` [B, H] of the transitions into s_1..s_H."""
+        cfg = self.cfg
+        with torch.no_grad():
             value = self.critic.value(feature)
             returns = lambda_returns(reward, continuation, value, cfg.gamma, cfg.lam)  # [B, H]
             alive = torch.cat([torch.ones_like(continuation[:, :1]), continuation[:, :-1]], 1)

@@ -3,6 +3,7 @@ update, training, resume, NaN stop, and learning a trivial task."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import pytest
@@ -126,6 +127,52 @@ def test_actor_critic_solves_a_known_imagined_problem():
     assert abs(before) < 0.5
     assert alignment() > 0.9
     assert sum(returns[-20:]) / 20 > 0.5 * sum(returns[:20]) / 20  # returns are negative: |R| at least halved
+
+
+def test_actor_critic_learns_the_trivial_task_on_the_true_dynamics(trivial_task):
+    """The agent's learning step (:meth:`ActorCritic.learn`) on trajectories of the simulator itself in place of
+    the world model, the actor reading the true 9-d proprioception: 600 updates of 32 x 16 steps (~25 s) take
+    the untrained hovering actor to reaching the target. Jerk weight 0 and gamma 0.95: with the paper's jerk term the
+    REINFORCE gradient shrinks the standard deviation to its floor within ~100 updates and the task is not solved
+    in 1,000 (README, "What limits each")."""
+    from mad.algos.collect import denormalise_action
+    from mad.envs.navigation import NavigationEnv
+
+    overrides = [*trivial_task.overrides, "env.reward.jerk=0", "env.render_depth=false", "env.grid_maps=false"]
+    env_cfg = load_config(DreamerTrainConfig, "dreamer/tiny", [*overrides, "env.n_envs=32"]).env
+    env = NavigationEnv(env_cfg)
+    torch.manual_seed(0)
+    cfg = ActorCriticConfig(units=64, layers=1, horizon=16, gamma=0.95, actor_lr=1e-3, critic_lr=1e-3)
+    agent = ActorCritic(cfg, features=9, actions=3, initial_mean=hover_action(env))
+
+    def score() -> dict:
+        def policy(eval_env):
+            return lambda obs: denormalise_action(eval_env, agent.actor.mean_action(obs["proprioception"]))
+
+        return evaluate_policy(dataclasses.replace(env_cfg, seed=999), policy, episodes=16)
+
+    before = score()
+    current = env.reset()["proprioception"]
+    for _ in range(600):
+        # An episode that ends inside the window ends the trajectory there (continuation 0; a truncation adds
+        # the bootstrap gamma v(final observation) to its reward): later steps get zero weight in the losses.
+        features, actions, rewards, continuations = [current], [], [], []
+        with torch.no_grad():
+            for _ in range(cfg.horizon):
+                action = agent.actor(current).sample()
+                obs, reward, terminated, truncated, info = env.step(denormalise_action(env, action))
+                final = info["final_observation"]["proprioception"]
+                reward = reward + cfg.gamma * truncated * agent.critic.value(final)
+                features.append(final)
+                actions.append(action)
+                rewards.append(reward)
+                continuations.append((~(terminated | truncated)).float())
+                current = obs["proprioception"]
+        agent.learn(*(torch.stack(x, 1) for x in (features, actions, rewards, continuations)))
+    after = score()
+    assert before["success_rate"] == 0.0
+    assert after["success_rate"] >= 0.5, after  # 11 of 16 when measured
+    assert after["collision_rate"] + after["out_of_arena_rate"] <= 0.125, after
 
 
 def test_task_agnostic_model_is_rejected():

@@ -73,3 +73,34 @@ def test_frozen_transfer_from_a_world_model_checkpoint(tmp_path):
 def test_online_mad_needs_grid_maps():
     with pytest.raises(ConfigError, match="grid_maps"):
         load_config(MADPPOTrainConfig, "mad-ppo/tiny", ["env.grid_maps=false"])
+
+
+# MAD trains alongside at a low replay ratio (one model update per 640 env steps after 4,096 prefilled): the model
+# updates dominate the cost of a learning run, and the actor's input keeps changing while MAD learns.
+MAD_ALONGSIDE = ["env.n_envs=32", "mad.replay_ratio=0.1", "mad.prefill=4096"]
+
+
+def test_mad_shac_learns_to_reach_a_near_target(tmp_path, trivial_task):
+    """SHAC's trivial-task test with the actor on MAD's features trained online: from hovering until the time-out
+    to reaching the target (16 of 16 held-out episodes when measured) after 65 k env steps, ~40 s on one core."""
+    overrides = [*trivial_task.overrides, *MAD_ALONGSIDE, "env_steps=65536", "agent.horizon=32", "agent.actor_lr=3e-4"]
+    trainer = MADSHACTrainer(load_config(MADSHACTrainConfig, "mad-shac/tiny", overrides), tmp_path / "run")
+    before, after = trivial_task.before_and_after(trainer)
+    assert trainer.mad.updates > 0
+    assert before["success_rate"] == 0.0
+    assert after["success_rate"] >= 0.5, after
+    assert after["reward_per_step"] > before["reward_per_step"] + 0.05, (before, after)
+
+
+def test_mad_ppo_learns_to_approach_a_near_target(tmp_path, trivial_task):
+    """PPO's trivial-task test with the actor on MAD's features trained online (half the replay ratio of MAD-SHAC's,
+    a higher learning rate): from hovering until the time-out to reaching the target in some held-out episodes
+    (6 of 16 when measured) and approaching it in the others, after 131 k env steps (~1 min on one core)."""
+    overrides = [*trivial_task.overrides, *MAD_ALONGSIDE, "mad.replay_ratio=0.05", "env_steps=131072"]
+    cfg = load_config(MADPPOTrainConfig, "mad-ppo/tiny", [*overrides, "agent.lr=2e-3", "agent.entropy=0.01"])
+    trainer = MADPPOTrainer(cfg, tmp_path / "run")
+    before, after = trivial_task.before_and_after(trainer)
+    assert trainer.mad.updates > 0
+    assert before["success_rate"] == 0.0
+    assert after["success_rate"] >= 0.25, after
+    assert after["reward_per_step"] > before["reward_per_step"] + 0.05, (before, after)
