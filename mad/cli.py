@@ -254,6 +254,12 @@ def _add_scene_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scene", choices=SCENES, help="scene kind (default: the run's)")
     p.add_argument("--sparsity", type=float, help="forest: area per tree in m^2 (default: the run's)")
     p.add_argument("--max-speed", type=float, help="desired max speed in m/s for every episode (default: the run's)")
+    p.add_argument(
+        "--side-margin",
+        type=float,
+        help="cluttered / forest: free arena beside the obstacle area in m, each side (0: the way to the target "
+        "leads through the obstacles; default: the run's)",
+    )
     p.add_argument("--episodes", type=int, default=64, help="episodes (default: %(default)s)")
     p.add_argument("--seed", type=int, default=12345, help="scene seed (default: %(default)s, unseen in training)")
     p.add_argument("--out", metavar="FILE.json", help="also write the JSON here")
@@ -261,8 +267,8 @@ def _add_scene_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def eval_env_config(env, args: argparse.Namespace):
-    """The run's env config ``env`` with the scene, sparsity, speed and seed asked for (no grid maps: agents act on
-    depth and proprioception; no gradients through the simulator)."""
+    """The run's env config ``env`` with the scene, sparsity, side margin, speed and seed asked for (no grid maps:
+    agents act on depth and proprioception; no gradients through the simulator)."""
     import dataclasses
 
     scene = env.scene
@@ -270,6 +276,8 @@ def eval_env_config(env, args: argparse.Namespace):
         scene = dataclasses.replace(scene, kind=args.scene)
     if args.sparsity is not None:
         scene = dataclasses.replace(scene, sparsity=args.sparsity)
+    if args.side_margin is not None:
+        scene = dataclasses.replace(scene, side_margin=args.side_margin)
     max_speed = env.max_speed if args.max_speed is None else (args.max_speed, args.max_speed)
     return dataclasses.replace(
         env, scene=scene, max_speed=max_speed, seed=args.seed, grid_maps=False, differentiable=False
@@ -295,6 +303,8 @@ def _score(policy, env_cfg, args: argparse.Namespace, source: dict) -> int:
     summary = {**source, "scene": env_cfg.scene.kind, "seed": args.seed, **scores}
     if env_cfg.scene.kind == "forest":
         summary["sparsity"] = env_cfg.scene.sparsity
+    if env_cfg.scene.kind in ("cluttered", "forest"):
+        summary["side_margin"] = env_cfg.scene.side_margin
     summary["max_speed"] = list(env_cfg.max_speed)
     text = _json(summary)
     print(text)

@@ -45,6 +45,7 @@ class SceneConfig:
     tree_radius: tuple[float, float] = (0.35, 0.45)  # forest: uniform range of tree radii (m)
     length: float = 24.0  # cluttered / forest: extent of the obstacle area along the start->target axis (m)
     width: float = 12.0  # cluttered / forest: lateral extent of the obstacle area (m)
+    side_margin: float = 3.0  # cluttered / forest: obstacle-free arena beside the obstacle area, each side (m)
     clearance: float = 1.5  # cluttered: free radius around start and target (m)
     flight_height: tuple[float, float] = (1.0, 3.0)  # start / target height range (m)
     ceiling: float = 8.0  # arena top for cluttered / forest (m); leaving the arena terminates
@@ -56,6 +57,7 @@ class SceneConfig:
         check_interval("scene.tree_radius", self.tree_radius, 0.01, 2.0)
         check_range("scene.length", self.length, 1.0, 1000.0)
         check_range("scene.width", self.width, 1.0, 1000.0)
+        check_range("scene.side_margin", self.side_margin, 0.0, 1000.0)
         check_range("scene.clearance", self.clearance, 0.0, 10.0)
         check_interval("scene.flight_height", self.flight_height, 0.3, 100.0)
         check_range("scene.ceiling", self.ceiling, self.flight_height[1] + 0.5, 1000.0)
@@ -186,7 +188,8 @@ def _cluttered(cfg: SceneConfig, n: int, s: _Sampler) -> Scene:
         if family.count:
             near = torch.minimum(family.sdf(start[:, None]), family.sdf(target[:, None]))[:, 0]
             family.mask &= near > cfg.clearance
-    low, high = _arena(s, n, (-5.0, -half_w - 3.0, 0.0), (cfg.length + 5.0, half_w + 3.0, cfg.ceiling))
+    half_arena = half_w + cfg.side_margin
+    low, high = _arena(s, n, (-5.0, -half_arena, 0.0), (cfg.length + 5.0, half_arena, cfg.ceiling))
     return Scene(spheres, boxes, cylinders, s.zeros(n), start, target, low, high)
 
 
@@ -209,7 +212,8 @@ def _forest(cfg: SceneConfig, n: int, s: _Sampler) -> Scene:
     cylinders = Cylinders(torch.stack([cell_x, cell_y], -1), radius, z, s.zeros(n, k) == 0)
     length, half_w = nx * side, ny * side / 2
     start, target = _endpoints(cfg, s, n, -3.0, length + 3.0, min(2.0, half_w))
-    low, high = _arena(s, n, (-8.0, -half_w - 3.0, 0.0), (length + 8.0, half_w + 3.0, cfg.ceiling))
+    half_arena = half_w + cfg.side_margin
+    low, high = _arena(s, n, (-8.0, -half_arena, 0.0), (length + 8.0, half_arena, cfg.ceiling))
     empty_boxes = Boxes(s.zeros(n, 0, 3), s.zeros(n, 0, 3), s.zeros(n, 0, 3, 3), s.zeros(n, 0).bool())
     return Scene(_empty_spheres(s, n), empty_boxes, cylinders, s.zeros(n), start, target, low, high)
 

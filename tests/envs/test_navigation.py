@@ -3,6 +3,7 @@ input validation and the differentiable (SHAC) mode."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import pytest
@@ -228,6 +229,26 @@ def test_target_velocity_eq2(seed):
     # within v_max of the target it is the offset itself
     torch.testing.assert_close(v[~far], offset[~far])
     assert (v.norm(dim=-1) <= max_speed + 1e-9).all()
+
+
+@pytest.mark.parametrize("kind", ["cluttered", "forest"])
+@pytest.mark.parametrize("margin", [0.0, 3.0])
+def test_side_margin_sets_the_free_arena_beside_the_obstacles(kind, margin):
+    """The arena reaches ``side_margin`` past the obstacle area on either side (0: as wide as the area, so the way
+    to the target leads through the obstacles); the obstacles themselves do not depend on it."""
+    cfg = SceneConfig(kind=kind, side_margin=margin)
+    scene = generate_scene(cfg, 3, torch.Generator().manual_seed(5), CPU)
+    other = generate_scene(dataclasses.replace(cfg, side_margin=7.0), 3, torch.Generator().manual_seed(5), CPU)
+    _, ny, side = forest_cells(cfg)
+    half_width = cfg.width / 2 if kind == "cluttered" else ny * side / 2
+    torch.testing.assert_close(scene.arena_high[:, 1], torch.full((3,), half_width + margin))
+    torch.testing.assert_close(scene.arena_low[:, 1], torch.full((3,), -half_width - margin))
+    torch.testing.assert_close(other.arena_high[:, 1] - scene.arena_high[:, 1], torch.full((3,), 7.0 - margin))
+    for family, same in zip(scene.families, other.families, strict=True):
+        assert torch.equal(family.mask, same.mask)
+    assert torch.equal(scene.target, other.target)
+    with pytest.raises(ConfigError, match=r"scene\.side_margin"):
+        SceneConfig(side_margin=-1.0)
 
 
 # --------------------------------------------------------------------------------------------------- forest
