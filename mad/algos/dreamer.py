@@ -8,6 +8,10 @@ entries of distinct replay windows, rolls the prior ``horizon`` steps with actio
   slow EMA copy of itself;
 - the actor by REINFORCE: ``-log pi(a_t) sg((R_t - v_t) / max(1, S)) - eta H(pi)``, where ``S`` is an EMA of the
   5th-95th percentile range of the returns; every step weighted by the imagined probability of still flying.
+  With ``actor_gradient="dynamics"`` the actor instead ascends ``R_t / max(1, S) + eta H(pi)`` by backpropagating
+  the lambda-returns through the reparameterised actions, the world model's prior dynamics, its reward head and the
+  critic (DreamerV1/V2's estimator for continuous actions; what SHAC does through the true simulator). The world
+  model's parameters get no gradient either way.
 
 Indexing: ``s_0`` is the start state, ``a_t ~ pi(s_t)``, ``s_{t+1} = prior(s_t, a_t)``; the reward and
 continuation heads read ``s_{t+1}`` (the world model predicts each entry's reward of the transition into it).
@@ -24,11 +28,13 @@ import torch
 from torch import Tensor, nn
 from torch.distributions import Independent, Normal
 
-from mad.config import ConfigError, check_range
+from mad.config import ConfigError, check_choice, check_range
 from mad.models.distributions import TwoHot
 from mad.models.networks import MLP
 from mad.models.rssm import State, stack
 from mad.models.world_model import WorldModel
+
+ACTOR_GRADIENTS = ("reinforce", "dynamics")
 
 
 @dataclass
@@ -49,6 +55,7 @@ class ActorCriticConfig:
     min_std: float = 0.1  # actor standard deviation range (normalised action units)
     max_std: float = 1.0
     init_std: float = 0.25  # untrained actor's std: exploration noise costs jerk reward (0.25 = 5 m/s^2 per axis)
+    actor_gradient: str = "reinforce"  # "reinforce" (DreamerV3, the paper) or "dynamics" (backprop through the model)
     grad_clip: float = 100.0
     eps: float = 1e-5
 
@@ -73,6 +80,7 @@ class ActorCriticConfig:
             )
         check_range("agent.grad_clip", self.grad_clip, 1e-6, 1e9)
         check_range("agent.eps", self.eps, 0.0, 1.0)
+        check_choice("agent.actor_gradient", self.actor_gradient, ACTOR_GRADIENTS)
 
 
 def lambda_returns(reward: Tensor, continuation: Tensor, value: Tensor, gamma: float, lam: float) -> Tensor:
@@ -86,6 +94,13 @@ def lambda_returns(reward: Tensor, continuation: Tensor, value: Tensor, gamma: f
         following = reward[:, t] + gamma * continuation[:, t] * ((1 - lam) * value[:, t + 1] + lam * following)
         returns.append(following)
     return torch.stack(returns[::-1], 1)
+
+
+def _survival_weight(continuation: Tensor, gamma: float) -> Tensor:
+    """Loss weights [B, H] of states 0..H-1: the discounted imagined probability of still flying (w_0 = 1) from
+    the continuation probabilities [B, H] of the transitions into states 1..H."""
+    alive = torch.cat([torch.ones_like(continuation[:, :1]), continuation[:, :-1]], 1)
+    return torch.cumprod(gamma * alive, 1) / gamma
 
 
 def _check_finite(name: str, loss: Tensor) -> None:
@@ -202,14 +217,17 @@ class ActorCritic(nn.Module):
         self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=cfg.actor_lr, eps=cfg.eps)
         self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr, eps=cfg.eps)
 
-    def imagine(self, model: WorldModel, start: State) -> tuple[State, Tensor]:
-        """Prior rollout of ``horizon`` steps from ``start`` [B] (detached) with actions sampled from the actor:
-        states [B, H + 1] (``s_0`` first) and the sampled actions [B, H]. The model steps with the samples clipped
-        to [-1, 1], as the env does; the samples themselves are returned, so REINFORCE scores them under the
-        actor's own density (clipping belongs to the environment)."""
+    def imagine(self, model: WorldModel, start: State, differentiable: bool = False) -> tuple[State, Tensor]:
+        """Prior rollout of ``horizon`` steps from ``start`` [B] with actions sampled from the actor: states
+        [B, H + 1] (``s_0`` first) and the sampled actions [B, H]. The model steps with the samples clipped to
+        [-1, 1], as the env does; the samples themselves are returned, so REINFORCE scores them under the actor's
+        own density (clipping belongs to the environment). ``differentiable``: reparameterised samples from the
+        undetached states, so the states carry gradients to the actor's parameters through the dynamics."""
         state, states, actions = start, [start], []
         for _ in range(self.cfg.horizon):
-            action = self.actor(state.feature.detach()).sample()
+            feature = state.feature if differentiable else state.feature.detach()
+            policy = self.actor(feature)
+            action = policy.rsample() if differentiable else policy.sample()
             state = model.rssm.img_step(state, action.clamp(-1.0, 1.0))
             states.append(state)
             actions.append(action)
@@ -218,11 +236,39 @@ class ActorCritic(nn.Module):
     def update(self, model: WorldModel, start: State) -> dict[str, Tensor]:
         """One actor and one critic step on rollouts imagined from ``start`` [B]; the world model is not trained
         (its parameters get no gradient from here)."""
+        if self.cfg.actor_gradient == "dynamics":
+            return self._dynamics_update(model, start.detach())
         with torch.no_grad():
             states, actions = self.imagine(model, start.detach())
             feature = states.feature  # [B, H + 1, F]
             heads = model.decode(feature[:, 1:], ("reward", "continuation"))
         return self.learn(feature, actions, heads["reward"], heads["continuation"])
+
+    def _dynamics_update(self, model: WorldModel, start: State) -> dict[str, Tensor]:
+        """The ``actor_gradient="dynamics"`` step: the lambda-returns of a differentiable imagined rollout
+        backpropagated to the actor alone (``torch.autograd.grad`` over its parameters: the world model and the
+        critic are only differentiated through), then the critic step of :meth:`learn` on the detached rollout."""
+        cfg = self.cfg
+        states, _ = self.imagine(model, start, differentiable=True)
+        feature = states.feature  # [B, H + 1, F], differentiable in the actor's parameters
+        heads = model.decode(feature[:, 1:], ("reward", "continuation"))
+        continuation = heads["continuation"].detach()
+        value = self.critic.value(feature)
+        returns = lambda_returns(heads["reward"], continuation, value, cfg.gamma, cfg.lam)
+        weight = _survival_weight(continuation, cfg.gamma)
+        scale = self.normaliser.update(returns)
+        entropy = self.actor(feature[:, :-1].detach()).entropy()
+        actor_loss = -(weight * (returns / scale + cfg.entropy * entropy)).mean()
+        _check_finite("agent/actor_loss", actor_loss)
+        parameters = list(self.actor.parameters())
+        gradients = torch.autograd.grad(actor_loss, parameters)
+        for parameter, gradient in zip(parameters, gradients, strict=True):
+            parameter.grad = gradient
+        actor_norm = self._actor_step()
+        feature, returns, value = feature.detach(), returns.detach(), value.detach()
+        metrics = self._critic_step(feature, returns, weight)
+        metrics.update(self._metrics(actor_loss, entropy, returns, heads["reward"], scale, value, actor_norm))
+        return metrics
 
     def learn(self, feature: Tensor, actions: Tensor, reward: Tensor, continuation: Tensor) -> dict[str, Tensor]:
         """One actor and one critic step on trajectories from anywhere (imagined, or a simulator's in the tests):
@@ -232,11 +278,9 @@ class ActorCritic(nn.Module):
         with torch.no_grad():
             value = self.critic.value(feature)
             returns = lambda_returns(reward, continuation, value, cfg.gamma, cfg.lam)  # [B, H]
-            alive = torch.cat([torch.ones_like(continuation[:, :1]), continuation[:, :-1]], 1)
-            weight = torch.cumprod(cfg.gamma * alive, 1) / cfg.gamma  # w_0 = 1: probability of still flying
+            weight = _survival_weight(continuation, cfg.gamma)
             scale = self.normaliser.update(returns)
             advantage = (returns - value[:, :-1]) / scale
-            slow_value = self.slow_critic.value(feature[:, :-1])
 
         policy = self.actor(feature[:, :-1])
         log_prob = policy.log_prob(actions)
@@ -245,9 +289,23 @@ class ActorCritic(nn.Module):
         _check_finite("agent/actor_loss", actor_loss)
         self.actor_optimizer.zero_grad(set_to_none=True)
         actor_loss.backward()
-        actor_norm = nn.utils.clip_grad_norm_(self.actor.parameters(), cfg.grad_clip)
-        self.actor_optimizer.step()
+        actor_norm = self._actor_step()
+        metrics = self._critic_step(feature, returns, weight)
+        metrics.update(self._metrics(actor_loss, entropy, returns, reward, scale, value, actor_norm))
+        return metrics
 
+    def _actor_step(self) -> Tensor:
+        """Clip the actor's gradients and step its optimiser; returns the gradient norm before clipping."""
+        norm = nn.utils.clip_grad_norm_(self.actor.parameters(), self.cfg.grad_clip)
+        self.actor_optimizer.step()
+        return norm
+
+    def _critic_step(self, feature: Tensor, returns: Tensor, weight: Tensor) -> dict[str, Tensor]:
+        """Two-hot regression of the critic on ``returns`` [B, H] of the states ``feature[:, :-1]``, pulled
+        towards the slow critic; then the slow critic's EMA step."""
+        cfg = self.cfg
+        with torch.no_grad():
+            slow_value = self.slow_critic.value(feature[:, :-1])
         logits = self.critic(feature[:, :-1])
         critic_loss = self.critic.loss(logits, returns) + cfg.slow_regulariser * self.critic.loss(logits, slow_value)
         critic_loss = (weight * critic_loss).mean()
@@ -259,16 +317,20 @@ class ActorCritic(nn.Module):
         with torch.no_grad():
             for slow, fast in zip(self.slow_critic.parameters(), self.critic.parameters(), strict=True):
                 slow.lerp_(fast, cfg.slow_critic_mix)
+        return {"agent/critic_loss": critic_loss.detach(), "agent/critic_grad_norm": critic_norm.detach()}
+
+    @staticmethod
+    def _metrics(
+        actor_loss: Tensor, entropy: Tensor, returns: Tensor, reward: Tensor, scale: Tensor, value: Tensor, norm: Tensor
+    ) -> dict[str, Tensor]:
         return {
             "agent/actor_loss": actor_loss.detach(),
-            "agent/critic_loss": critic_loss.detach(),
             "agent/entropy": entropy.mean().detach(),
             "agent/return": returns.mean().detach(),
             "agent/imagined_reward": reward.mean().detach(),
             "agent/return_scale": scale.detach(),
             "agent/value": value.mean().detach(),
-            "agent/actor_grad_norm": actor_norm.detach(),
-            "agent/critic_grad_norm": critic_norm.detach(),
+            "agent/actor_grad_norm": norm.detach(),
         }
 
     def optimizer_state(self) -> dict:

@@ -119,7 +119,9 @@ class MADFeatures:
         due = math.floor(trained / (cfg.batch_size * cfg.sequence_length)) - self.updates
         metrics = []
         for _ in range(max(0, due)):
-            batch = self.replay.sample(cfg.batch_size, cfg.sequence_length, self.generator)
+            batch = self.replay.sample(
+                cfg.batch_size, cfg.sequence_length, self.generator, cfg.replay.terminal_fraction
+            )
             where = f"world-model update {self.updates}"
             metrics.append(world_model_step(self.model, self.optimizer, batch, where, self.run_dir))
             self.updates += 1

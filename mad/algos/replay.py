@@ -9,6 +9,10 @@ stored, then the first observation of the next one (``is_first``), so both sides
 :meth:`Replay.sample` draws ``batch`` windows of ``length`` consecutive entries of one env, uniformly over all
 valid windows; a window may cross an episode start, which then carries ``is_first`` and resets the model state
 there. The window's first entry is flagged ``is_first`` as well: the model starts from its initial state.
+Optionally a fraction of the windows instead end at a termination (a collision or an exit), drawn uniformly over
+the stored ones: they are ~1 % of the entries, too rare in uniform batches for the reward and continuation
+heads to learn that a crash costs and ends the flight, and an actor trained on a model that has not learnt it
+flies into the ground.
 
 Memory: :attr:`Replay.bytes_per_entry` (2,206 bytes for 18x32 depth, 9-d sensors, 3-d actions and two 4,000-voxel
 maps: 1,152 depth + 1,000 maps + 54 vectors and flags).
@@ -28,9 +32,11 @@ from mad.sim.gridmap import pack, unpack
 @dataclass
 class ReplayConfig:
     capacity: int = 100_000  # entries, all envs together (oldest overwritten first)
+    terminal_fraction: float = 0.0  # share of each training batch's windows that end at a stored termination
 
     def __post_init__(self) -> None:
         check_range("replay.capacity", self.capacity, 1, 1 << 34)
+        check_range("replay.terminal_fraction", self.terminal_fraction, 0.0, 1.0)
 
 
 class Replay:
@@ -86,17 +92,38 @@ class Replay:
         self.position[envs] = (slot + 1) % self.length
         self.count[envs] += 1
 
-    def sample(self, batch: int, length: int, generator: torch.Generator | None = None) -> dict[str, Tensor]:
-        """``batch`` windows of ``length`` consecutive entries [batch, length, ...] (maps unpacked to bool)."""
+    def sample(
+        self, batch: int, length: int, generator: torch.Generator | None = None, terminal_fraction: float = 0.0
+    ) -> dict[str, Tensor]:
+        """``batch`` windows of ``length`` consecutive entries [batch, length, ...] (maps unpacked to bool); the
+        first ``round(terminal_fraction * batch)`` of them end at a stored termination while there is one (the
+        window starts at the env's oldest entry if the termination is closer to it than ``length``)."""
         filled = self.count.clamp(max=self.length)
         starts = (filled - length + 1).clamp_min(0)  # valid window starts per env
         if length > self.length or int(starts.sum()) == 0:
             raise ValueError(f"replay holds no window of {length} entries yet (per env: at most {self.length})")
         pick = torch.multinomial(starts.double(), batch, replacement=True, generator=generator).to(self.device)
         offset = (torch.rand(batch, generator=generator).to(self.device) * starts[pick]).long()
+        n_terminal = round(terminal_fraction * batch)
+        if n_terminal:
+            env, age = self._terminations()
+            fits = starts[env] > 0  # age < filled, so a window ending there fits once the env holds a window
+            env, age = env[fits], age[fits]
+            if env.numel():
+                chosen = torch.randint(env.numel(), (n_terminal,), generator=generator).to(self.device)
+                pick[:n_terminal] = env[chosen]
+                offset[:n_terminal] = (age[chosen] - length + 1).clamp_min(0)
         out = self._gather(pick, offset, length)
         out["is_first"][:, 0] = True  # the model starts each window from its initial state
         return out
+
+    def _terminations(self) -> tuple[Tensor, Tensor]:
+        """Every stored termination as (env, position in that env's history counted from its oldest entry)."""
+        filled = self.count.clamp(max=self.length)
+        oldest = (self.position - filled) % self.length
+        age = (torch.arange(self.length, device=self.device) - oldest[:, None]) % self.length  # [n_envs, L]
+        env, slot = torch.nonzero(~self.data["continuation"] & (age < filled[:, None]), as_tuple=True)
+        return env, age[env, slot]
 
     def windows(self, length: int, stride: int | None = None) -> dict[str, Tensor]:
         """Every window of ``length`` entries that starts at a multiple of ``stride`` (default ``length``) of each

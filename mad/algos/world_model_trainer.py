@@ -214,7 +214,7 @@ class WorldModelTrainer:
     # --------------------------------------------------------------------------------------------- training
     def update(self) -> dict[str, torch.Tensor]:
         cfg = self.cfg
-        batch = self.replay.sample(cfg.batch_size, cfg.sequence_length, self.generator)
+        batch = self.replay.sample(cfg.batch_size, cfg.sequence_length, self.generator, cfg.replay.terminal_fraction)
         metrics = world_model_step(self.model, self.optimizer, batch, f"update {self.updates}", self.run_dir)
         self.updates += 1
         return metrics

@@ -3,6 +3,7 @@ update, training, resume, NaN stop, and learning a trivial task."""
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
 
@@ -20,6 +21,7 @@ from mad.cli import main
 from mad.config import ConfigError, load_config
 from mad.eval.agent_eval import evaluate_policy
 from mad.models.rssm import State
+from mad.models.world_model import WorldModel, WorldModelConfig
 from mad.utils.checkpoint import load_checkpoint
 
 SHORT = ["env_steps=320", "eval_every=100000", "replay_ratio=4"]
@@ -104,12 +106,16 @@ class _PointModel:
         return {"reward": -position.norm(dim=-1), "continuation": torch.ones_like(position[..., 0])}
 
 
-def test_actor_critic_solves_a_known_imagined_problem():
-    """REINFORCE on normalised lambda-returns with the two-hot critic finds the analytic optimum of
-    :class:`_PointModel`: after 200 updates the mean action points at the origin from random positions (the
-    untrained actor's direction is unrelated to it) and the imagined return has improved."""
+@pytest.mark.parametrize("actor_gradient", ["reinforce", "dynamics"])
+def test_actor_critic_solves_a_known_imagined_problem(actor_gradient):
+    """Either actor gradient (REINFORCE on normalised lambda-returns, or the returns backpropagated through the
+    model) with the two-hot critic finds the analytic optimum of :class:`_PointModel`: after 200 updates the mean
+    action points at the origin from random positions (the untrained actor's direction is unrelated to it) and
+    the imagined return has improved."""
     torch.manual_seed(0)
-    cfg = ActorCriticConfig(units=64, layers=1, starts=256, horizon=16, actor_lr=1e-3, critic_lr=1e-3)
+    cfg = ActorCriticConfig(
+        units=64, layers=1, starts=256, horizon=16, actor_lr=1e-3, critic_lr=1e-3, actor_gradient=actor_gradient
+    )
     agent = ActorCritic(cfg, features=3, actions=3)
     empty = torch.zeros(256, 0, 1)
     probe = torch.rand(1000, 3) * 2 - 1
@@ -129,20 +135,42 @@ def test_actor_critic_solves_a_known_imagined_problem():
     assert sum(returns[-20:]) / 20 > 0.5 * sum(returns[:20]) / 20  # returns are negative: |R| at least halved
 
 
+def test_dynamics_gradient_trains_the_actor_alone():
+    """``actor_gradient=dynamics`` differentiates the returns through the world model without training it: after
+    an update the model's parameters hold no gradient and are unchanged, while the actor has moved (the reward
+    head's output layer is randomised: zero-initialised, it would pass no gradient back)."""
+    torch.manual_seed(0)
+    model = WorldModel(
+        WorldModelConfig(deter=16, groups=2, classes=4, units=16, layers=1, embed=8, sensory_embed=8, cnn_channels=2)
+    )
+    torch.nn.init.normal_(model.reward_head[-1].weight, std=0.1)
+    before = copy.deepcopy(model.state_dict())
+    cfg = ActorCriticConfig(units=16, layers=1, starts=8, horizon=4, actor_gradient="dynamics")
+    agent = ActorCritic(cfg, model.rssm.feature_size, 3)
+    actor_before = copy.deepcopy(agent.actor.state_dict())
+    start = model.rssm.img_step(model.rssm.initial(8, "cpu"), torch.rand(8, 3) * 2 - 1)
+    metrics = agent.update(model, start)
+    assert all(torch.isfinite(v) for v in metrics.values())
+    assert all(p.grad is None for p in model.parameters())
+    assert all(torch.equal(v, before[k]) for k, v in model.state_dict().items())
+    assert any(not torch.equal(v, actor_before[k]) for k, v in agent.actor.state_dict().items())
+
+
 def test_actor_critic_learns_the_trivial_task_on_the_true_dynamics(trivial_task):
     """The agent's learning step (:meth:`ActorCritic.learn`) on trajectories of the simulator itself in place of
-    the world model, the actor reading the true 9-d proprioception: 600 updates of 32 x 16 steps (~25 s) take
-    the untrained hovering actor to reaching the target. Jerk weight 0 and gamma 0.95: with the paper's jerk term the
-    REINFORCE gradient shrinks the standard deviation to its floor within ~100 updates and the task is not solved
-    in 1,000 (README, "What limits each")."""
+    the world model, the actor reading the true 9-d proprioception: 600 updates of 128 x 16 steps take the
+    untrained hovering actor to reaching the target (measured: 16, 16 and 15 of 16 for seeds 0-2). Jerk weight 0 and
+    gamma 0.95: with the paper's jerk term the REINFORCE gradient shrinks the standard deviation to its floor within
+    ~100 updates and the task is not solved in 1,000 (README, "Where the agents stand"). With 32 trajectories per
+    update it learns for one seed in three, and an actor learning rate of 1e-3 reaches 16 of 16 and loses it again."""
     from mad.algos.collect import denormalise_action
     from mad.envs.navigation import NavigationEnv
 
     overrides = [*trivial_task.overrides, "env.reward.jerk=0", "env.render_depth=false", "env.grid_maps=false"]
-    env_cfg = load_config(DreamerTrainConfig, "dreamer/tiny", [*overrides, "env.n_envs=32"]).env
+    env_cfg = load_config(DreamerTrainConfig, "dreamer/tiny", [*overrides, "env.n_envs=128"]).env
     env = NavigationEnv(env_cfg)
     torch.manual_seed(0)
-    cfg = ActorCriticConfig(units=64, layers=1, horizon=16, gamma=0.95, actor_lr=1e-3, critic_lr=1e-3)
+    cfg = ActorCriticConfig(units=64, layers=1, horizon=16, gamma=0.95, actor_lr=3e-4, critic_lr=1e-3)
     agent = ActorCritic(cfg, features=9, actions=3, initial_mean=hover_action(env))
 
     def score() -> dict:
@@ -171,7 +199,7 @@ def test_actor_critic_learns_the_trivial_task_on_the_true_dynamics(trivial_task)
         agent.learn(*(torch.stack(x, 1) for x in (features, actions, rewards, continuations)))
     after = score()
     assert before["success_rate"] == 0.0
-    assert after["success_rate"] >= 0.5, after  # 11 of 16 when measured
+    assert after["success_rate"] >= 0.75, after
     assert after["collision_rate"] + after["out_of_arena_rate"] <= 0.125, after
 
 

@@ -104,3 +104,46 @@ def test_sequences_are_every_env_in_order_and_refuse_a_wrapped_replay():
         replay.add(_entry(3, step, torch.zeros(3, dtype=torch.bool)))
     with pytest.raises(ValueError, match="wrapped"):
         replay.sequences()
+
+
+@given(st.integers(0, 10_000), st.integers(2, 12), st.integers(20, 90), st.floats(0.1, 1.0))
+@settings(max_examples=25, deadline=None)
+def test_terminal_windows_end_at_stored_terminations(seed, length, steps, fraction):
+    """The first ``round(fraction * batch)`` windows end at a termination still in the ring (brute-force list of
+    the stored ones), or start at the env's oldest entry when it lies closer than ``length``; with none stored
+    the batch is the uniform sample."""
+    g = torch.Generator().manual_seed(seed)
+    replay = _replay(capacity=60, n_envs=3)
+    terminations = set()
+    for step in range(steps):
+        entry = _entry(3, step, torch.full((3,), step == 0))
+        entry["continuation"] = torch.rand(3, generator=g) > 0.05
+        for env in (~entry["continuation"]).nonzero()[:, 0].tolist():
+            terminations.add((env, step))
+        replay.add(entry)
+    if length > replay.length:
+        return
+    stored = {(env, step) for env, step in terminations if step >= steps - replay.length}
+    batch = replay.sample(64, length, torch.Generator().manual_seed(seed), terminal_fraction=fraction)
+    env = batch["proprioception"][..., 0].long()
+    step = batch["proprioception"][..., 1].long()
+    assert ((step[:, 1:] - step[:, :-1]) == 1).all()
+    oldest = max(0, steps - replay.length)
+    for b in range(round(fraction * 64) if stored else 0):
+        inside = [(int(env[b, t]), int(step[b, t])) for t in range(length)]
+        assert inside[-1] in stored or (int(step[b, 0]) == oldest and set(inside) & stored)
+    if not stored:
+        assert torch.equal(batch["reward"], replay.sample(64, length, torch.Generator().manual_seed(seed))["reward"])
+
+
+def test_terminal_fraction_zero_is_the_uniform_sample_and_all_terminations_get_drawn():
+    replay = _replay(capacity=60, n_envs=3)
+    for step in range(40):
+        entry = _entry(3, step, torch.full((3,), step == 0))
+        entry["continuation"][1] = step not in (12, 25, 33)  # the ring keeps steps 20-39: 12 is gone
+        replay.add(entry)
+    uniform = replay.sample(32, 5, torch.Generator().manual_seed(0))
+    assert torch.equal(uniform["reward"], replay.sample(32, 5, torch.Generator().manual_seed(0), 0.0)["reward"])
+    batch = replay.sample(200, 5, torch.Generator().manual_seed(1), terminal_fraction=1.0)
+    last = {tuple(entry) for entry in batch["proprioception"][:, -1, :2].long().tolist()}
+    assert last == {(1, 25), (1, 33)}
