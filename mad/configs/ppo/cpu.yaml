@@ -1,10 +1,12 @@
-# PPO baseline on 2 CPU cores: 64 envs x 32-step rollouts (2,048 transitions per update).
+# PPO baseline on 2 CPU cores: 64 envs x 32-step rollouts (2,048 transitions per update). Learning rate 1e-3 and
+# entropy bonus 0.01 as in the trivial-task learning test: with 3e-4 / 0.001 a 30-minute run settled on hovering.
 env:
   n_envs: 64
 agent:
   rollout_steps: 32
   epochs: 4
   minibatches: 4
-  lr: 0.0003
+  lr: 0.001
+  entropy: 0.01
 env_steps: 20000000
 checkpoint_minutes: 10.0
