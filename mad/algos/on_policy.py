@@ -8,8 +8,6 @@ atomically every ``checkpoint_minutes`` and at the end; ``--resume`` continues w
 
 from __future__ import annotations
 
-import math
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -17,7 +15,7 @@ import torch
 from torch import Tensor, nn
 from tqdm import tqdm
 
-from mad.algos.run import CHECKPOINT, EpisodeStats, prepare_run_dir, progress_postfix
+from mad.algos.run import CHECKPOINT, EpisodeStats, RunClock, prepare_run_dir, progress_postfix
 from mad.config import check_range, to_dict
 from mad.envs.navigation import NavigationConfig, NavigationEnv
 from mad.utils.checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
@@ -134,31 +132,26 @@ class OnPolicyTrainer:
         """Run until ``env_steps`` (or the time limit); returns the last logged record."""
         cfg = self.cfg
         bar = tqdm(total=cfg.env_steps, initial=self.env_steps, unit="step", disable=progress is False)
-        started, started_steps, started_updates = time.monotonic(), self.env_steps, self.updates
-        seconds_before, last_checkpoint = self.train_seconds, time.monotonic()
-        deadline = started + 60.0 * cfg.time_limit_minutes if cfg.time_limit_minutes else math.inf
+        clock = RunClock(
+            cfg.time_limit_minutes, cfg.checkpoint_minutes, self.env_steps, self.updates, self.train_seconds
+        )
         logged: dict[str, float] = {}
         try:
-            while self.env_steps < cfg.env_steps and time.monotonic() < deadline:
+            while self.env_steps < cfg.env_steps and clock.running():
                 before = self.env_steps
                 metrics = self.iteration()
                 self.updates += 1
                 check_finite(metrics, self.updates, self.run_dir)
                 bar.update(self.env_steps - before)
                 if self.updates % cfg.log_every == 0:
-                    elapsed = time.monotonic() - started
                     metrics.update(self.stats.pop())
-                    metrics["env_steps_per_s"] = (self.env_steps - started_steps) / elapsed
-                    metrics["updates_per_s"] = (self.updates - started_updates) / elapsed
-                    metrics["updates"] = self.updates
-                    metrics["train_minutes"] = (seconds_before + elapsed) / 60.0
+                    metrics.update(clock.throughput(self.env_steps, self.updates))
                     logged = self.logger.log(self.env_steps, metrics)
                     bar.set_postfix(progress_postfix(logged, self.updates))
-                if time.monotonic() - last_checkpoint >= 60.0 * cfg.checkpoint_minutes:
-                    self.train_seconds = seconds_before + time.monotonic() - started
+                if clock.checkpoint_due():
+                    self.train_seconds = clock.train_seconds()
                     self.save()
-                    last_checkpoint = time.monotonic()
-            self.train_seconds = seconds_before + time.monotonic() - started
+            self.train_seconds = clock.train_seconds()
             self.save()
         finally:
             bar.close()

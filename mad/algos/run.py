@@ -1,8 +1,10 @@
-"""Run-directory plumbing shared by every trainer: the folder checks, the saved config, the file names, episode
-statistics and the progress-bar summary."""
+"""Run-directory plumbing shared by every trainer: the folder checks, the saved config, the file names, the
+wall-clock bookkeeping of a training loop, episode statistics and the progress-bar summary."""
 
 from __future__ import annotations
 
+import math
+import time
 from pathlib import Path
 
 import torch
@@ -28,6 +30,44 @@ def prepare_run_dir(run_dir: str | Path, cfg, resume: bool) -> Path:
     run_dir.mkdir(parents=True, exist_ok=True)
     save_config(cfg, run_dir / CONFIG)
     return checkpoint
+
+
+class RunClock:
+    """Wall time of one ``train()`` call: the time limit, the checkpoint cadence and the throughput figures, with
+    the seconds of the runs it resumed carried in ``seconds_before`` (a checkpoint stores :meth:`train_seconds`)."""
+
+    def __init__(
+        self, time_limit_minutes: float, checkpoint_minutes: float, env_steps: int, updates: int, seconds_before: float
+    ):
+        self.started = self.last_checkpoint = time.monotonic()
+        self.deadline = self.started + 60.0 * time_limit_minutes if time_limit_minutes else math.inf
+        self.checkpoint_seconds = 60.0 * checkpoint_minutes
+        self.started_steps, self.started_updates, self.seconds_before = env_steps, updates, seconds_before
+
+    def running(self) -> bool:
+        """False once the time limit has passed."""
+        return time.monotonic() < self.deadline
+
+    def train_seconds(self) -> float:
+        return self.seconds_before + time.monotonic() - self.started
+
+    def checkpoint_due(self) -> bool:
+        """True (and the cadence restarts) once ``checkpoint_minutes`` have passed since the last checkpoint."""
+        if time.monotonic() - self.last_checkpoint < self.checkpoint_seconds:
+            return False
+        self.last_checkpoint = time.monotonic()
+        return True
+
+    def throughput(self, env_steps: int, updates: int) -> dict[str, float]:
+        """The timing fields of a metrics record: env steps and updates per second in this call, the update
+        count and the training minutes over the whole run."""
+        elapsed = time.monotonic() - self.started
+        return {
+            "env_steps_per_s": (env_steps - self.started_steps) / elapsed,
+            "updates_per_s": (updates - self.started_updates) / elapsed,
+            "updates": updates,
+            "train_minutes": (self.seconds_before + elapsed) / 60.0,
+        }
 
 
 class EpisodeStats:

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import ClassVar
@@ -22,7 +21,7 @@ from tqdm import tqdm
 
 from mad.algos.collect import Collector
 from mad.algos.replay import Replay, ReplayConfig
-from mad.algos.run import CHECKPOINT, REPLAY, prepare_run_dir, progress_postfix
+from mad.algos.run import CHECKPOINT, REPLAY, RunClock, prepare_run_dir, progress_postfix
 from mad.config import ConfigError, check_choice, check_range, to_dict
 from mad.envs.navigation import PROPRIOCEPTION_DIM, NavigationConfig, NavigationEnv
 from mad.envs.policies import POLICIES, Policy, make_policy
@@ -236,27 +235,23 @@ class WorldModelTrainer:
         """Run until ``env_steps`` (or the time limit); returns the last evaluation."""
         cfg = self.cfg
         bar = tqdm(total=cfg.env_steps, initial=self.env_steps, unit="step", disable=progress is False)
-        last_checkpoint, last_eval_at = time.monotonic(), self.env_steps
-        started, started_steps, started_updates = time.monotonic(), self.env_steps, self.updates
-        seconds_before = self.train_seconds
+        clock = RunClock(
+            cfg.time_limit_minutes, cfg.checkpoint_minutes, self.env_steps, self.updates, self.train_seconds
+        )
+        last_eval_at = self.env_steps
         pending: list[dict[str, torch.Tensor]] = []
         evaluation: dict[str, float] = {}
         try:
-            deadline = started + 60.0 * cfg.time_limit_minutes if cfg.time_limit_minutes else math.inf
-            while self.env_steps < cfg.env_steps and time.monotonic() < deadline:
+            while self.env_steps < cfg.env_steps and clock.running():
                 self.collector.step()
                 self.env_steps += self.env.n_envs
                 bar.update(self.env.n_envs)
                 for _ in range(max(0, self.updates_due())):
                     pending.append(self.update())
                     if self.updates % cfg.log_every == 0:
-                        elapsed = time.monotonic() - started
                         record = {k: torch.stack([m[k] for m in pending]).mean() for k in pending[0]}
                         record.update(self.collector.pop_stats())
-                        record["env_steps_per_s"] = (self.env_steps - started_steps) / elapsed
-                        record["updates_per_s"] = (self.updates - started_updates) / elapsed
-                        record["updates"] = self.updates
-                        record["train_minutes"] = (seconds_before + elapsed) / 60.0
+                        record.update(clock.throughput(self.env_steps, self.updates))
                         logged = self.logger.log(self.env_steps, record)
                         bar.set_postfix(progress_postfix(logged, self.updates))
                         pending = []
@@ -264,12 +259,11 @@ class WorldModelTrainer:
                     evaluation = self.logger.log(self.env_steps, self.evaluate())
                     last_eval_at = self.env_steps
                     bar.write(_summary(self.env_steps, evaluation))
-                if time.monotonic() - last_checkpoint >= 60.0 * cfg.checkpoint_minutes:
-                    self.train_seconds = seconds_before + time.monotonic() - started
+                if clock.checkpoint_due():
+                    self.train_seconds = clock.train_seconds()
                     self.save()
-                    last_checkpoint = time.monotonic()
             evaluation = self.logger.log(self.env_steps, self.evaluate())
-            self.train_seconds = seconds_before + time.monotonic() - started
+            self.train_seconds = clock.train_seconds()
             self.save()
         finally:
             bar.close()
