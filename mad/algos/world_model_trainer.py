@@ -19,6 +19,7 @@ from typing import ClassVar
 import torch
 from tqdm import tqdm
 
+from mad.algos.action_response import action_response
 from mad.algos.collect import Collector
 from mad.algos.replay import Replay, ReplayConfig
 from mad.algos.run import CHECKPOINT, REPLAY, RunClock, prepare_run_dir, progress_postfix
@@ -229,6 +230,9 @@ class WorldModelTrainer:
         for row in scores["prior"]:
             if row["k"] in (1, 4, 8, 16):
                 flat.update({f"eval/prior_k{row['k']}/{k}": v for k, v in row.items() if k != "k"})
+        if self.model.sensory_head is not None:
+            response = action_response(self.model, dataclasses.replace(self.cfg.env, seed=self.cfg.seed + 3000))
+            flat.update({f"eval/action_response/gain_{axis}": row["gain"] for axis, row in response.items()})
         return flat
 
     def train(self, progress: bool | None = None) -> dict[str, float]:

@@ -10,6 +10,13 @@ Loss (summed over voxels / pixels / dimensions, averaged over batch and time)::
     recon = BCE(occ_hat, occ) on visible voxels + BCE(vis_hat, vis) + symlog-MSE(sensory)
             + two-hot CE(reward) + BCE(continue)          (free bits per sample and step)
 
+Open-loop term (``open_loop_weight`` > 0; PlaNet's overshooting on the low-dimensional heads, not in DreamerV3 or
+the paper): from the posterior at every ``open_loop_stride``-th step the prior is rolled ``open_loop_horizon`` steps
+on the actions taken, and its sensory, reward and continuation predictions are scored like the reconstruction.
+Why: the one-step KL sits inside the free bits without using the action (a command moves the thrust by ~9 % per
+step through the actuation lag), and a 30-minute cpu model predicted the same velocity 16 steps ahead for any
+command (README, "Where the agents stand"); imagination then has nothing to optimise.
+
 Variants (one switch each, :class:`WorldModelConfig`): the reconstruction ``target``; ``sensory_encoder`` off
 (depth-only input); ``sensory_decoder`` on ``attached`` or ``detached`` (h, z) (the paper's reconstruction study);
 ``task_agnostic`` (no reward decoder and the target-directed velocity neither input nor target: the recipe for
@@ -29,13 +36,14 @@ from torch import Tensor, nn
 from mad.config import ConfigError, check_choice, check_range
 from mad.models.distributions import TwoHot, categorical_kl, free_bits_kl, symexp, symlog
 from mad.models.networks import MLP, ConvGridDecoder, DenseGridDecoder, DepthDecoder, DepthEncoder
-from mad.models.rssm import RSSM, State
+from mad.models.rssm import RSSM, State, index
 
 TARGET_VELOCITY = slice(0, 3)  # of the 9-d sensory vector [v_tar, v, up]
 VELOCITY = slice(3, 6)
 UP = slice(6, 9)
 HEADS = ("occupancy", "visibility", "depth", "sensory", "reward", "continuation")
 LOSS_TERMS = ("occupancy", "visibility", "depth", "sensory", "reward", "continuation", "dynamics", "representation")
+OPEN_LOOP_HEADS = ("sensory", "reward", "continuation")
 
 
 @dataclass
@@ -66,6 +74,9 @@ class WorldModelConfig:
     recon_scale: float = 1.0
     sensory_scale: float = 1.0  # weight of the sensory term inside the reconstruction (grid terms sum 8,000 voxels)
     occupancy_positive_weight: float = 1.0  # BCE weight of occupied (visible) voxels; 1 = paper eq. (10)
+    open_loop_weight: float = 0.0  # weight of the open-loop prior's sensory / reward / continuation loss; 0: off
+    open_loop_horizon: int = 16  # prior steps rolled from each start
+    open_loop_stride: int = 4  # steps between the posterior states the open-loop rollouts start from
     lr: float = 1e-4
     eps: float = 1e-8
     grad_clip: float = 1000.0
@@ -86,9 +97,12 @@ class WorldModelConfig:
         check_range("model.unimix", self.unimix, 0.0, 1.0)
         check_range("model.reward_bins", self.reward_bins, 2, 4096)
         for name in (
-            "kl_dynamics", "kl_representation", "free_bits", "recon_scale", "sensory_scale", "occupancy_positive_weight"
+            "kl_dynamics", "kl_representation", "free_bits", "recon_scale", "sensory_scale",
+            "occupancy_positive_weight", "open_loop_weight",
         ):  # fmt: skip
             check_range(f"model.{name}", getattr(self, name), 0.0, 1e3)
+        check_range("model.open_loop_horizon", self.open_loop_horizon, 1, 1024)
+        check_range("model.open_loop_stride", self.open_loop_stride, 1, 1024)
         check_range("model.lr", self.lr, 1e-8, 1.0)
         check_range("model.eps", self.eps, 0.0, 1.0)
         check_range("model.grad_clip", self.grad_clip, 1e-6, 1e9)
@@ -225,14 +239,7 @@ class WorldModel(nn.Module):
             )
         if "depth" in out:
             terms["depth"] = (out["depth"] - batch["depth"] / self.spaces.max_range).square().sum((-2, -1))
-        if "sensory" in out:
-            target = symlog(batch["proprioception"][..., self.sensory_dims])
-            terms["sensory"] = cfg.sensory_scale * (out["sensory"] - target).square().sum(-1)
-        if "reward" in out:
-            terms["reward"] = self.two_hot.loss(out["reward"], batch["reward"])
-        terms["continuation"] = F.binary_cross_entropy_with_logits(
-            out["continuation"], batch["continuation"].to(dtype), reduction="none"
-        )
+        terms.update(self._low_dimensional_losses(out, batch))
         recon = sum(terms.values())
         post_probs, prior_probs = self.rssm.probs(posterior.logits), self.rssm.probs(prior.logits)
         kl_dynamics = categorical_kl(post_probs.detach(), prior_probs)
@@ -244,11 +251,55 @@ class WorldModel(nn.Module):
             + cfg.kl_dynamics * terms["dynamics"]
             + cfg.kl_representation * terms["representation"]
         ).mean()
+        if cfg.open_loop_weight > 0:
+            open_loop = self.open_loop_loss(posterior, batch)
+            total = total + cfg.open_loop_weight * open_loop
+            terms["open_loop"] = open_loop
         metrics = {f"loss/{name}": value.mean().detach() for name, value in terms.items()}
         metrics["loss/total"] = total.detach()
         metrics["kl"] = kl_dynamics.mean().detach()
         metrics["posterior_entropy"] = -(post_probs * post_probs.log()).sum((-2, -1)).mean().detach()
         return total, metrics, posterior
+
+    def _low_dimensional_losses(self, out: dict[str, Tensor], batch: dict[str, Tensor]) -> dict[str, Tensor]:
+        """Sensory (scaled symlog squared error), reward (two-hot) and continuation (BCE) losses [...] of head
+        outputs ``out`` against the same-shaped entries of ``batch``."""
+        terms = {}
+        if "sensory" in out:
+            target = symlog(batch["proprioception"][..., self.sensory_dims])
+            terms["sensory"] = self.cfg.sensory_scale * (out["sensory"] - target).square().sum(-1)
+        if "reward" in out:
+            terms["reward"] = self.two_hot.loss(out["reward"], batch["reward"])
+        terms["continuation"] = F.binary_cross_entropy_with_logits(
+            out["continuation"], batch["continuation"].to(out["continuation"].dtype), reduction="none"
+        )
+        return terms
+
+    def open_loop_loss(self, posterior: State, batch: dict[str, Tensor], sample: bool = True) -> Tensor:
+        """Mean sensory + reward + continuation loss of the prior rolled open-loop on the actions taken from the
+        posteriors [B, T] at steps 0, stride, 2 stride, ...; a predicted step counts while it lies inside the
+        window and its episode (no ``is_first`` since the start)."""
+        cfg = self.cfg
+        steps = batch["is_first"].shape[1]
+        starts = torch.arange(0, steps - 1, cfg.open_loop_stride, device=batch["is_first"].device)  # [S]
+        start = index(posterior, (slice(None), starts))  # [B, S]
+        state = State(start.deter.flatten(0, 1), start.stoch.flatten(0, 1), start.logits.flatten(0, 1))
+        valid = torch.ones_like(batch["is_first"][:, starts])  # [B, S]
+        total, count = 0.0, 0.0
+        for k in range(1, cfg.open_loop_horizon + 1):
+            t = starts + k
+            inside = t < steps
+            if not inside.any():
+                break
+            t = t.clamp(max=steps - 1)
+            valid = valid & inside & ~batch["is_first"][:, t]
+            target = {name: batch[name][:, t].flatten(0, 1) for name in ("proprioception", "reward", "continuation")}
+            state = self.rssm.img_step(state, batch["action"][:, t].flatten(0, 1), sample)
+            losses = self._low_dimensional_losses(self.heads(state.feature, OPEN_LOOP_HEADS), target)
+            mask = valid.flatten().to(state.deter.dtype)
+            total = total + (sum(losses.values()) * mask).sum()
+            count = count + mask.sum()
+        return total / torch.clamp(torch.as_tensor(count, dtype=state.deter.dtype), min=1.0)
 
     def parameter_counts(self) -> dict[str, int]:
         """Parameters per component and in total."""

@@ -9,7 +9,8 @@ import torch
 
 from mad.config import ConfigError
 from mad.models.distributions import categorical_kl
-from mad.models.world_model import Spaces, WorldModel, WorldModelConfig
+from mad.models.rssm import index
+from mad.models.world_model import OPEN_LOOP_HEADS, Spaces, WorldModel, WorldModelConfig
 
 TINY = WorldModelConfig(
     deter=16, groups=4, classes=4, units=16, layers=1, grid_units=16, cnn_channels=4, embed=16, sensory_embed=8
@@ -231,3 +232,46 @@ def test_posterior_step_is_the_posterior_of_obs_step():
         state, _ = model.rssm.obs_step(state, *args, sample=False)
         acting = model.rssm.posterior_step(acting, *args, sample=False)
         assert torch.equal(state.deter, acting.deter) and torch.equal(state.stoch, acting.stoch)
+
+
+def _open_loop_by_brute_force(model, posterior, batch, horizon, stride):
+    """Nested loops over rows, starts and steps: the mean loss of every open-loop prediction that stays inside the
+    window and its episode."""
+    rows, steps = batch["is_first"].shape
+    losses = []
+    for b in range(rows):
+        for start in range(0, steps - 1, stride):
+            state = index(posterior, (slice(b, b + 1), start))
+            for t in range(start + 1, min(start + horizon, steps - 1) + 1):
+                if batch["is_first"][b, t]:
+                    break
+                state = model.rssm.img_step(state, batch["action"][b : b + 1, t], sample=False)
+                target = {k: batch[k][b : b + 1, t] for k in ("proprioception", "reward", "continuation")}
+                losses.append(
+                    sum(model._low_dimensional_losses(model.heads(state.feature, OPEN_LOOP_HEADS), target).values())
+                )
+    return torch.cat(losses).mean()
+
+
+@pytest.mark.parametrize("horizon, stride", [(1, 1), (3, 2), (16, 1), (4, 5)])
+def test_open_loop_loss_matches_a_brute_force_rollout(horizon, stride):
+    model = WorldModel(dataclasses.replace(TINY, open_loop_horizon=horizon, open_loop_stride=stride), SPACES)
+    batch = _batch(b=3, t=9, seed=1)
+    batch["is_first"][0, 4] = True
+    batch["is_first"][2, 1] = True
+    batch["is_first"][1, 0] = True
+    posterior, _ = model.observe(batch, sample=False)
+    expected = _open_loop_by_brute_force(model, posterior, batch, horizon, stride)
+    assert torch.allclose(model.open_loop_loss(posterior, batch, sample=False), expected, rtol=1e-5)
+
+
+def test_open_loop_term_adds_to_the_loss_with_its_weight():
+    batch = _batch(b=2, t=6)
+    totals = {}
+    for weight in (0.0, 2.0):
+        torch.manual_seed(0)  # the same weights and the same posterior samples
+        total, metrics, _ = WorldModel(dataclasses.replace(TINY, open_loop_weight=weight), SPACES).loss(batch)
+        totals[weight] = total, metrics
+    (off, off_metrics), (on, on_metrics) = totals[0.0], totals[2.0]
+    assert "loss/open_loop" not in off_metrics and on_metrics["loss/open_loop"] > 0
+    assert torch.allclose(on, off + 2.0 * on_metrics["loss/open_loop"], rtol=1e-5)
