@@ -2,8 +2,8 @@
 
 The world-model loop of :class:`~mad.algos.world_model_trainer.WorldModelTrainer` (collect, replay ratio,
 held-out reconstruction scores, atomic checkpoints, resume) with the actor as the behaviour policy and, after
-every world-model update, one actor-critic update on rollouts imagined from ``agent.starts`` distinct replay
-windows of ``agent.context`` entries (:mod:`mad.algos.dreamer`).
+every world-model update past the first ``pretrain_updates``, one actor-critic update on rollouts imagined from
+``agent.starts`` distinct replay windows of ``agent.context`` entries (:mod:`mad.algos.dreamer`).
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ from mad.algos.collect import hover_action, normalise_action
 from mad.algos.dreamer import ActorCritic, ActorCriticConfig
 from mad.algos.latent_policy import LatentPolicy
 from mad.algos.world_model_trainer import WorldModelTrainConfig, WorldModelTrainer
-from mad.config import ConfigError, check_choice
+from mad.config import ConfigError, check_choice, check_range
 from mad.envs.navigation import NavigationEnv
 from mad.envs.policies import POLICIES, Policy, make_policy
 from mad.models.rssm import index
@@ -32,12 +32,14 @@ class DreamerTrainConfig(WorldModelTrainConfig):
     agent: ActorCriticConfig = field(default_factory=ActorCriticConfig)
     behaviour: str = "actor"  # "actor" (on-policy Dreamer) or a scripted policy of mad.envs.policies
     prefill_behaviour: str = "actor"  # collects the first ``prefill`` env steps ("random": DreamerV3's uniform fill)
+    pretrain_updates: int = 0  # world-model-only updates at the end of the prefill, before the actor-critic learns
 
     BEHAVIOURS: ClassVar[tuple[str, ...]] = ("actor", *POLICIES)
 
     def __post_init__(self) -> None:
         super().__post_init__()
         check_choice("prefill_behaviour", self.prefill_behaviour, self.BEHAVIOURS)
+        check_range("pretrain_updates", self.pretrain_updates, 0, 1e9)
         if self.model.task_agnostic:
             raise ConfigError("model.task_agnostic must be false for Dreamer (imagination needs the reward head)")
 
@@ -90,8 +92,16 @@ class DreamerTrainer(WorldModelTrainer):
         self.agent.load_state_dict(payload["agent"])
         self.agent.load_optimizer_state(payload["agent_optimizer"])
 
+    def updates_due(self) -> int:
+        """The replay-ratio schedule, plus ``pretrain_updates`` in one burst once the prefill is stored (DreamerV1's
+        pretraining: imagination starts from a model that has seen the prefill, not from an untrained one)."""
+        burst = self.cfg.pretrain_updates if self.env_steps >= self.cfg.prefill else 0
+        return super().updates_due() + burst
+
     def update(self) -> dict[str, Tensor]:
         metrics = super().update()
+        if self.updates <= self.cfg.pretrain_updates:
+            return metrics
         agent = self.cfg.agent
         windows = self.replay.sample(agent.starts, agent.context, self.generator)
         with torch.no_grad():

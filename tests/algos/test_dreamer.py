@@ -317,3 +317,20 @@ def test_prefill_behaviour_collects_the_prefill_then_the_actor_takes_over(tmp_pa
     hover = torch.tensor(hover_action(trainer.env))
     acting = acting.reshape(-1, 3)
     assert (acting.mean(0) - hover).abs().max() < 0.15 and acting.std(0).max() < 0.35  # init_std 0.25
+
+
+def test_pretrain_updates_train_the_model_alone_first(tmp_path):
+    """``pretrain_updates``: that many world-model updates in one burst once the prefill is stored, the actor-critic
+    untouched by them; the replay-ratio schedule follows on top."""
+    cfg = _config("dreamer", "prefill=160", "pretrain_updates=5", "env_steps=160", "sequence_length=8")
+    trainer = DreamerTrainer(cfg, tmp_path / "run")
+    model, agent = copy.deepcopy(trainer.model.state_dict()), copy.deepcopy(trainer.agent.state_dict())
+    trainer.train(progress=False)
+    assert trainer.updates == 5
+    assert all(torch.equal(v, agent[k]) for k, v in trainer.agent.state_dict().items())
+    assert any(not torch.equal(v, model[k]) for k, v in trainer.model.state_dict().items())
+    more = DreamerTrainer(dataclasses.replace(cfg, env_steps=320), tmp_path / "more")
+    more.train(progress=False)
+    entries = cfg.batch_size * cfg.sequence_length
+    assert more.updates == 5 + int(cfg.replay_ratio * (320 - 160) // entries)
+    assert any(not torch.equal(v, agent[k]) for k, v in more.agent.state_dict().items())
