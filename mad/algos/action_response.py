@@ -4,8 +4,9 @@ From held-out episodes filtered by the posterior for ``settle`` hovering steps, 
 (normalised units) from hover along one local axis (x+, x-, y+, y-, z+, z-) is held for ``horizon`` steps, in the
 simulator and in the model's prior. The score per axis is the local velocity along that axis at the end, simulated
 and decoded from the prior, and their ratio (the *gain*; 1 when the model predicts the simulated velocity change, 0
-when it ignores the command). Imagined actor-critic learning has nothing to optimise when the gain is near 0: a
-30-minute ``cpu`` MAD-Dreamer model had gains of -0.1 to 0.1 (README, "Where the agents stand").
+when it ignores the command). Imagined actor-critic learning has nothing to optimise where the gain is near 0: a
+30-minute ``cpu`` MAD-Dreamer model had gains of -0.11 to 0.24, the DreamerV3 one 0.08 for climbing (README,
+"Where the agents stand"). Latents are sampled by default, as imagination does.
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ def action_response(
     amplitude: float = 0.5,
     settle: int = 4,
     episodes: int = 16,
+    sample: bool = True,
 ) -> dict[str, dict[str, float]]:
     """``{axis: {"simulated": v, "predicted": v_hat, "gain": v_hat / v}}`` (local velocity along the axis, m/s,
     mean over ``episodes`` held-out episodes of ``env_cfg``'s seed) for each of :data:`AXES`."""
@@ -36,7 +38,9 @@ def action_response(
     velocity_dims = [model.sensory_dims.index(d) for d in range(VELOCITY.start, VELOCITY.stop)]
     env_cfg = dataclasses.replace(env_cfg, n_envs=episodes, differentiable=False, grid_maps=False)
     with torch.no_grad(), torch.random.fork_rng(devices=[]):  # leaves the caller's random stream alone
-        return {axis: _response(model, env_cfg, axis, velocity_dims, horizon, amplitude, settle) for axis in AXES}
+        return {
+            axis: _response(model, env_cfg, axis, velocity_dims, horizon, amplitude, settle, sample) for axis in AXES
+        }
 
 
 def _response(
@@ -47,6 +51,7 @@ def _response(
     horizon: int,
     amplitude: float,
     settle: int,
+    sample: bool,
 ) -> dict[str, float]:
     """Simulated and predicted velocity after holding the ``axis`` command (one row of :func:`action_response`)."""
     number, episodes = AXES.index(axis), env_cfg.n_envs
@@ -67,7 +72,7 @@ def _response(
     command = hover.clone()
     command[:, dim] = (command[:, dim] + sign * amplitude).clamp(-1.0, 1.0)
     for _ in range(horizon):
-        state = model.rssm.img_step(state, command, sample=False)
+        state = model.rssm.img_step(state, command, sample)
         _, _, _, _, info = env.step(denormalise_action(env, command))
     simulated = info["final_observation"]["proprioception"][:, VELOCITY][:, dim].mean()
     predicted = model.decode(state.feature, ("sensory",))["sensory"][:, velocity_dims][:, dim].mean()

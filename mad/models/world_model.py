@@ -13,9 +13,10 @@ Loss (summed over voxels / pixels / dimensions, averaged over batch and time)::
 Open-loop term (``open_loop_weight`` > 0; PlaNet's overshooting on the low-dimensional heads, not in DreamerV3 or
 the paper): from the posterior at every ``open_loop_stride``-th step the prior is rolled ``open_loop_horizon`` steps
 on the actions taken, and its sensory, reward and continuation predictions are scored like the reconstruction.
-Why: the one-step KL sits inside the free bits without using the action (a command moves the thrust by ~9 % per
-step through the actuation lag), and a 30-minute cpu model predicted the same velocity 16 steps ahead for any
-command (README, "Where the agents stand"); imagination then has nothing to optimise.
+Why: the one-step KL can sit inside the free bits without using the action (a command moves the thrust by ~9 % per
+step through the actuation lag, and a collective-thrust command does not show in the sensory vector at all).
+Measured: lower held-out open-loop velocity errors, no larger action-response gains (README, "Where the agents
+stand").
 
 Variants (one switch each, :class:`WorldModelConfig`): the reconstruction ``target``; ``sensory_encoder`` off
 (depth-only input); ``sensory_decoder`` on ``attached`` or ``detached`` (h, z) (the paper's reconstruction study);
