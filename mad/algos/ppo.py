@@ -1,8 +1,8 @@
 """PPO with an asymmetric critic (the paper's PPO baseline, section IV-A.2): the actor sees depth and the 9-d
 proprioception, the critic the privileged simulator state.
 
-- Advantages by GAE over rollouts of ``rollout_steps``; a truncated episode (success, time-out, leaving the
-  arena) bootstraps from the critic's value of its *final* observation, a terminated one (collision) does not.
+- Advantages by GAE over rollouts of ``rollout_steps``; a truncated episode (success, time-out) bootstraps from
+  the critic's value of its *final* observation, a terminated one (collision, leaving the arena) does not.
 - Clipped surrogate objective, entropy bonus, value loss on returns normalised by a running mean / std
   (the critic predicts normalised values), global gradient clipping.
 - Actions are a diagonal Gaussian over normalised actions ([-1, 1] per axis after clipping) with a learnt,
