@@ -43,7 +43,6 @@ TARGET_VELOCITY = slice(0, 3)  # of the 9-d sensory vector [v_tar, v, up]
 VELOCITY = slice(3, 6)
 UP = slice(6, 9)
 HEADS = ("occupancy", "visibility", "depth", "sensory", "reward", "continuation")
-LOSS_TERMS = ("occupancy", "visibility", "depth", "sensory", "reward", "continuation", "dynamics", "representation")
 OPEN_LOOP_HEADS = ("sensory", "reward", "continuation")
 
 
