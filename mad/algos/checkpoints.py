@@ -104,8 +104,7 @@ def _latent_agent(payload: dict, cfg, path: str | Path, device: torch.device | s
         return model, LatentActor(agent.actor, reads_proprioception=False)
     if kind in ("mad-ppo", "mad-shac"):  # MAD features + the target velocity
         model = mad_world_model(payload, env_spaces(cfg.env), device)
-        agent = cfg.agent
-        actor = FeatureActor(model.rssm.feature_size, model.spaces.actions, agent.units, agent.layers, 0.0, None)
+        actor = FeatureActor(cfg.agent, model.rssm.feature_size, model.spaces.actions, None)
         actor.load_state_dict(payload["actor"])
         return model, LatentActor(actor.to(device).eval(), reads_proprioception=True)
     raise ValueError(f"{str(path)!r} holds a {kind!r} checkpoint, not an agent acting on a world model's state")

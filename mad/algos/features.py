@@ -10,6 +10,7 @@ updates at ``replay_ratio`` after ``prefill`` env steps), or is loaded frozen fr
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -18,7 +19,7 @@ from torch import Tensor, nn
 from torch.distributions import Independent
 
 from mad.algos.collect import ReplayWriter, normalise_action
-from mad.algos.ppo import GaussianHead
+from mad.algos.ppo import ActorNetworkConfig, GaussianHead
 from mad.algos.replay import ReplayConfig
 from mad.algos.world_model_trainer import build_replay, env_spaces, world_model_step
 from mad.config import ConfigError, check_range, from_dict, to_dict
@@ -153,9 +154,11 @@ class FeatureActor(nn.Module):
     Gaussian over normalised actions (:class:`~mad.algos.ppo.GaussianHead`); reads ``obs["features"]`` and
     ``obs["proprioception"]``, so it drops in for the depth actor."""
 
-    def __init__(self, features: int, actions: int, units: int, layers: int, init_log_std: float, initial_mean):
+    def __init__(self, cfg: ActorNetworkConfig, features: int, actions: int, initial_mean: Sequence[float] | None):
         super().__init__()
-        self.head = GaussianHead(features + 3, actions, units, layers, init_log_std, initial_mean)
+        self.head = GaussianHead(
+            features + 3, actions, cfg.units, cfg.layers, cfg.init_log_std, cfg.min_log_std, initial_mean
+        )
 
     def forward(self, obs: dict[str, Tensor]) -> Independent:
         return self.head(self._inputs(obs))

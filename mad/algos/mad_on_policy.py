@@ -59,10 +59,7 @@ class MADPerception:
         super().build()
 
     def build_actor(self) -> nn.Module:
-        agent = self.cfg.agent
-        actor = FeatureActor(
-            self.mad.size, self.env.action_dim, agent.units, agent.layers, agent.init_log_std, hover_action(self.env)
-        )
+        actor = FeatureActor(self.cfg.agent, self.mad.size, self.env.action_dim, hover_action(self.env))
         return actor.to(self.env.device)
 
     def after_reset(self, obs: dict[str, Tensor]) -> None:

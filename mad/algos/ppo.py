@@ -29,6 +29,7 @@ class ActorNetworkConfig:
     """Sizes of the actor and privileged critic networks shared by PPO and SHAC (and their MAD variants)."""
 
     init_log_std: float = -1.5  # std 0.22 of the action range: wider noise costs more jerk reward than survival pays
+    min_log_std: float = -20.0  # floor of the learnt log std (the jerk term otherwise drives PPO's noise to ~0)
     units: int = 256
     layers: int = 2
     cnn_channels: int = 16
@@ -41,6 +42,7 @@ class ActorNetworkConfig:
         check_range("agent.layers", self.layers, 0, 16)
         check_range("agent.cnn_stages", self.cnn_stages, 1, 6)
         check_range("agent.init_log_std", self.init_log_std, -10.0, 2.0)
+        check_range("agent.min_log_std", self.min_log_std, -20.0, self.init_log_std)
 
 
 @dataclass
@@ -122,17 +124,27 @@ class RunningMeanStd(nn.Module):
 
 class GaussianHead(nn.Module):
     """Input [..., I] -> diagonal Gaussian over normalised actions: mean ``tanh`` of an MLP (starting near
-    ``initial_mean``), a learnt state-independent log standard deviation."""
+    ``initial_mean``), a learnt state-independent log standard deviation, used at or above ``min_log_std``."""
 
-    def __init__(self, inputs: int, actions: int, units: int, layers: int, init_log_std: float, initial_mean=None):
+    def __init__(
+        self,
+        inputs: int,
+        actions: int,
+        units: int,
+        layers: int,
+        init_log_std: float,
+        min_log_std: float,
+        initial_mean=None,
+    ):
         super().__init__()
         self.net = MLP(inputs, actions, units, layers)
         init_mean_bias(self.net[-1], initial_mean)
         self.log_std = nn.Parameter(torch.full((actions,), init_log_std))
+        self.min_log_std = min_log_std
 
     def forward(self, x: Tensor) -> Independent:
         mean = self.mean_action(x)
-        return Independent(Normal(mean, self.log_std.exp().expand_as(mean)), 1)
+        return Independent(Normal(mean, self.log_std.clamp(min=self.min_log_std).exp().expand_as(mean)), 1)
 
     def mean_action(self, x: Tensor) -> Tensor:
         return torch.tanh(self.net(x))
@@ -153,7 +165,9 @@ class DepthActor(nn.Module):
     ):
         super().__init__()
         self.image = DepthEncoder(height, width, max_range, cfg.cnn_channels, cfg.cnn_stages, cfg.embed)
-        self.head = GaussianHead(cfg.embed + sensory, actions, cfg.units, cfg.layers, cfg.init_log_std, initial_mean)
+        self.head = GaussianHead(
+            cfg.embed + sensory, actions, cfg.units, cfg.layers, cfg.init_log_std, cfg.min_log_std, initial_mean
+        )
 
     def forward(self, obs: dict[str, Tensor]) -> Independent:
         return self.head(torch.cat([self.image(obs["depth"]), symlog(obs["proprioception"])], -1))

@@ -1,5 +1,7 @@
 # PPO baseline on 2 CPU cores: 64 envs x 32-step rollouts (2,048 transitions per update). Learning rate 1e-3 and
 # entropy bonus 0.01 as in the trivial-task learning test: with 3e-4 / 0.001 a 30-minute run settled on hovering.
+# The log-std floor (std 0.135 of the half-range, 2.7 m/s^2) keeps it exploring: without it the jerk term drove the
+# entropy to -4.9 within 9 minutes and the policy timed out at 0.3 m/s.
 env:
   n_envs: 64
 agent:
@@ -8,5 +10,6 @@ agent:
   minibatches: 4
   lr: 0.001
   entropy: 0.01
+  min_log_std: -2.0
 env_steps: 20000000
 checkpoint_minutes: 10.0
