@@ -30,6 +30,7 @@ POLICIES = (
     "straight",
     "wander",
 )  # mirrors mad.envs.policies.POLICIES (kept here for a torch-free --help)
+SUCCESS_RULES = ("arrival", "hold")  # mirrors mad.envs.navigation.SUCCESS_RULES
 
 
 def _json(value) -> str:
@@ -260,6 +261,12 @@ def _add_scene_arguments(p: argparse.ArgumentParser) -> None:
         help="cluttered / forest: free arena beside the obstacle area in m, each side (0: the way to the target "
         "leads through the obstacles; default: the run's)",
     )
+    p.add_argument(
+        "--success-rule",
+        choices=SUCCESS_RULES,
+        help="arrival: reaching the target ends the episode as a success; hold: a success is being at the target "
+        "when the time limit ends the flight (DiffAero's rule; default: the run's)",
+    )
     p.add_argument("--episodes", type=int, default=64, help="episodes (default: %(default)s)")
     p.add_argument("--seed", type=int, default=12345, help="scene seed (default: %(default)s, unseen in training)")
     p.add_argument("--out", metavar="FILE.json", help="also write the JSON here")
@@ -267,8 +274,8 @@ def _add_scene_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def eval_env_config(env, args: argparse.Namespace):
-    """The run's env config ``env`` with the scene, sparsity, side margin, speed and seed asked for (no grid maps:
-    agents act on depth and proprioception; no gradients through the simulator)."""
+    """The run's env config ``env`` with the scene, sparsity, side margin, speed, success rule and seed asked for
+    (no grid maps: agents act on depth and proprioception; no gradients through the simulator)."""
     import dataclasses
 
     scene = env.scene
@@ -279,8 +286,9 @@ def eval_env_config(env, args: argparse.Namespace):
     if args.side_margin is not None:
         scene = dataclasses.replace(scene, side_margin=args.side_margin)
     max_speed = env.max_speed if args.max_speed is None else (args.max_speed, args.max_speed)
+    rule = env.success_rule if args.success_rule is None else args.success_rule
     return dataclasses.replace(
-        env, scene=scene, max_speed=max_speed, seed=args.seed, grid_maps=False, differentiable=False
+        env, scene=scene, max_speed=max_speed, success_rule=rule, seed=args.seed, grid_maps=False, differentiable=False
     )
 
 
@@ -306,6 +314,7 @@ def _score(policy, env_cfg, args: argparse.Namespace, source: dict) -> int:
     if env_cfg.scene.kind in ("cluttered", "forest"):
         summary["side_margin"] = env_cfg.scene.side_margin
     summary["max_speed"] = list(env_cfg.max_speed)
+    summary["success_rule"] = env_cfg.success_rule
     text = _json(summary)
     print(text)
     if args.out:

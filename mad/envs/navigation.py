@@ -8,8 +8,11 @@ accelerations (m/s^2) in the local frame, clipped to ``env.action_low`` / ``env.
 
 Episode ends: collision (the drone sphere of ``drone_radius`` touches an obstacle or the ground) and leaving the
 arena *terminate* (no flight continues past them: a learner bootstrapping there would value an exit like a clean
-flight on, and with the survival bonus per step, an exit over the obstacles would pay); reaching the target (within
-``success_radius``, without collision) and the time limit *truncate* (a learner should bootstrap there).
+flight on, and with the survival bonus per step, an exit over the obstacles would pay); the time limit *truncates*
+(a learner should bootstrap there). ``success_rule`` says what a success is: ``"arrival"`` (default) reaching the
+target (within ``success_radius``, without collision), which truncates the episode; ``"hold"`` (DiffAero's rule)
+being within ``success_radius`` when the time limit ends the flight, which goes on past the first arrival. Every
+episode record carries ``arrival_time``, the time of the first arrival (NaN if none).
 Time alignment: the observation returned by ``step`` is rendered from the state *after* the step, and the reward
 scores that same transition.
 """
@@ -24,7 +27,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from mad.config import ConfigError, check_interval, check_range
+from mad.config import ConfigError, check_choice, check_interval, check_range
 from mad.sim import dynamics, tensors
 from mad.sim.camera import Camera, CameraConfig
 from mad.sim.dynamics import DynamicsConfig, DynamicsParams, QuadState
@@ -34,6 +37,7 @@ from mad.sim.gridmap import Grid, GridConfig, occupancy, update_visibility
 from mad.sim.scene import Scene, SceneConfig, generate_scene
 
 PROPRIOCEPTION_DIM = 9
+SUCCESS_RULES = ("arrival", "hold")
 REWARD_TERMS = ("survival", "collision", "velocity", "position", "height", "approach", "avoid", "jerk")
 
 
@@ -67,7 +71,8 @@ class NavigationConfig:
     render_depth: bool = True  # camera on; off leaves "depth" out of the observation
     max_speed: tuple[float, float] = (3.0, 6.0)  # per-episode desired max speed v_max of eq. (2) (m/s)
     episode_time: float = 20.0  # time limit (s)
-    success_radius: float = 0.5  # reaching within this distance of the target is a success (m)
+    success_radius: float = 0.5  # within this distance of the target counts as at the target (m)
+    success_rule: str = "arrival"  # "arrival": reaching the target ends the flight; "hold": at the target at the end
     drone_radius: float = 0.2  # collision sphere (m)
     privileged_obstacles: int = 8  # nearest obstacles described in the privileged critic state
     differentiable: bool = False  # keep the autograd graph through steps (SHAC); call env.detach() to cut it
@@ -80,6 +85,7 @@ class NavigationConfig:
         check_interval("env.max_speed", self.max_speed, 0.1, 50.0)
         check_range("env.episode_time", self.episode_time, self.dynamics.dt, 3600.0)
         check_range("env.success_radius", self.success_radius, 0.01, 10.0)
+        check_choice("env.success_rule", self.success_rule, SUCCESS_RULES)
         check_range("env.drone_radius", self.drone_radius, 0.0, 2.0)
         check_range("env.privileged_obstacles", self.privileged_obstacles, 0, 256)
         if self.grid_maps and not self.render_depth:
@@ -241,6 +247,7 @@ class NavigationEnv:
         self.episode_step = torch.zeros(n, dtype=torch.long, device=self.device)
         self.episode_return = torch.zeros(n, device=self.device)
         self.path_length = torch.zeros(n, device=self.device)
+        self.arrival_step = torch.zeros(n, dtype=torch.long, device=self.device)  # 0: not at the target yet
         self.peak_speed = torch.zeros(n, device=self.device)
         self.speed_sum = torch.zeros(n, device=self.device)
         self.obs: dict[str, Tensor] | None = None
@@ -332,7 +339,7 @@ class NavigationEnv:
             action = action.detach()
         previous = self.state
         with self._phase("physics"):
-            state, reward, terms, collided, outside, success = self._transition(
+            state, reward, terms, collided, outside, arrived = self._transition(
                 previous,
                 action,
                 self.params,
@@ -346,8 +353,16 @@ class NavigationEnv:
         with self._phase("bookkeeping"):
             self.episode_step += 1
             time_out = self.episode_step >= self.max_episode_steps
-            terminated = collided | (outside & ~success)
-            truncated = ~terminated & (success | time_out)
+            first = arrived & (self.arrival_step == 0)
+            self.arrival_step = torch.where(first, self.episode_step, self.arrival_step)
+            if cfg.success_rule == "arrival":
+                success = arrived
+                terminated = collided | (outside & ~success)
+                truncated = ~terminated & (success | time_out)
+            else:
+                terminated = collided | outside
+                truncated = ~terminated & time_out
+                success = arrived & truncated
             speed = state.velocity.detach().norm(dim=-1)
             self.path_length += (state.position - previous.position).detach().norm(dim=-1)
             self.peak_speed = torch.maximum(self.peak_speed, speed)
@@ -398,6 +413,9 @@ class NavigationEnv:
             "out_of_arena": outside[ids] & ~success[ids] & ~collided[ids],
             "time_out": time_out[ids] & ~outside[ids] & ~success[ids] & ~collided[ids],
             "path_length": self.path_length[ids].clone(),
+            "arrival_time": torch.where(
+                self.arrival_step[ids] > 0, self.arrival_step[ids].float() * self.dt, torch.nan
+            ),
             "peak_speed": self.peak_speed[ids].clone(),
             "mean_speed": self.speed_sum[ids] / steps.float(),
             "max_speed": self.max_speed[ids].clone(),
@@ -447,7 +465,9 @@ class NavigationEnv:
         mask = torch.zeros(self.n_envs, dtype=torch.bool, device=self.device)
         mask[ids] = True
         self.state = self.state.where(mask, state)  # keeps the graph of the envs that go on
-        for buffer in (self.episode_step, self.episode_return, self.path_length, self.peak_speed, self.speed_sum):
+        for buffer in (
+            self.episode_step, self.episode_return, self.path_length, self.arrival_step, self.peak_speed, self.speed_sum
+        ):  # fmt: skip
             buffer[ids] = 0
 
     def _observe(

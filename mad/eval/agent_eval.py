@@ -28,10 +28,11 @@ def evaluate_policy(
     """Fly ``episodes`` episodes (one per env, seed ``env_cfg.seed``) with the policy built by ``policy(env)``.
 
     Returns the rates of each outcome (they sum to 1), the mean episode return and reward per step (returns
-    favour long episodes: a success ends one early), mean and peak speed (m/s; peak =
+    favour long episodes: under the ``arrival`` rule a success ends one early), mean and peak speed (m/s; peak =
     the largest over all episodes, mean of the per-episode peaks as ``peak_speed_mean``), path length (m) and
-    episode time (s) over all episodes, and completion time (s) of the successful ones (NaN if none). The same
-    config, seed and policy give the same scores: the global torch RNG is seeded for the duration."""
+    episode time (s) over all episodes, and completion time (s; the first arrival at the target) of the successful
+    ones (NaN if none). The same config, seed and policy give the same scores: the global torch RNG is seeded for
+    the duration."""
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
         raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
     with torch.random.fork_rng(devices=[]):  # the policy's own draws (e.g. sampled latents) are seeded too
@@ -73,5 +74,5 @@ def _evaluate(env: NavigationEnv, policy: Callable[[NavigationEnv], Policy], epi
     out["peak_speed_mean"] = float(records["peak_speed"].mean())
     out["path_length"] = float(records["path_length"].mean())
     out["episode_time"] = float(records["time"].mean())
-    out["completion_time"] = float(records["time"][success].mean()) if success.any() else float("nan")
+    out["completion_time"] = float(records["arrival_time"][success].mean()) if success.any() else float("nan")
     return out

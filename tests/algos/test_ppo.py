@@ -8,11 +8,11 @@ import pytest
 import torch
 
 from mad.algos.checkpoints import load_agent
-from mad.algos.ppo import RunningMeanStd, clipped_policy_loss, gae
+from mad.algos.ppo import GaussianHead, RunningMeanStd, clipped_policy_loss, gae
 from mad.algos.ppo_trainer import PPOTrainConfig, PPOTrainer
 from mad.algos.run import CHECKPOINT
 from mad.cli import main
-from mad.config import load_config
+from mad.config import ConfigError, load_config
 from mad.eval.agent_eval import evaluate_policy
 from mad.utils.checkpoint import load_checkpoint
 
@@ -46,6 +46,22 @@ def test_clipped_policy_loss_by_hand():
     # ratios 1.5 / 0.5 / 1.1 / 0.7 with clip 0.2: min(r A, clip(r) A) = 2.4, 1.0, -1.1, -0.8
     loss = clipped_policy_loss(log_prob, old, advantage, 0.2)
     assert torch.isclose(loss, -torch.tensor([2.4, 1.0, -1.1, -0.8]).mean())
+
+
+def test_log_std_floor_bounds_the_noise_and_stops_its_gradient_below():
+    head = GaussianHead(4, 3, 8, 1, init_log_std=-1.0, min_log_std=-2.0)
+    x = torch.randn(5, 4)
+    with torch.no_grad():
+        head.log_std.copy_(torch.tensor([-3.0, -2.0, -1.5]))
+    dist = head(x)
+    assert torch.allclose(dist.base_dist.stddev[0], torch.tensor([-2.0, -2.0, -1.5]).exp())
+    dist.entropy().sum().backward()  # d entropy / d log std = 1 per dim where the floor does not bind
+    assert head.log_std.grad[0] == 0.0 and head.log_std.grad[2] == 5.0
+
+
+def test_log_std_floor_is_checked():
+    with pytest.raises(ConfigError, match=r"agent\.min_log_std"):
+        _config("agent.min_log_std=0.0")  # above init_log_std
 
 
 def test_running_mean_std_matches_the_whole_data():

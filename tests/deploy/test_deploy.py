@@ -197,11 +197,13 @@ def test_export_and_fly_from_the_command_line(exported, tmp_path, capsys):
     assert main(["export", str(checkpoint), "--out", str(tmp_path / "policy")]) == 0
     capsys.readouterr()
     args = ["--episodes", "4", "--scene", "forest", "--sparsity", "20", "--max-speed", "5", "--side-margin", "0"]
+    args += ["--success-rule", "hold"]
     assert main(["fly", str(tmp_path / "policy"), *args]) == 0
     flown = json.loads(capsys.readouterr().out)
     assert main(["eval", str(checkpoint), *args]) == 0
     evaluated = json.loads(capsys.readouterr().out)
     assert flown["episodes"] == 4 and flown["policy"] == str(tmp_path / "policy")
     assert flown["side_margin"] == evaluated["side_margin"] == 0.0
+    assert flown["success_rule"] == evaluated["success_rule"] == "hold"
     for key in ("success_rate", "collision_rate", "time_out_rate", "out_of_arena_rate"):
         assert flown[key] == evaluated[key], key

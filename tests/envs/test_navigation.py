@@ -424,6 +424,46 @@ def test_success_truncates_and_final_observation():
     assert obs["depth"].shape == (4, 9, 16) and final["depth"].shape == (4, 9, 16)
 
 
+def test_hold_rule_flies_on_past_arrival_and_scores_the_end():
+    """DiffAero's rule: arriving does not end the flight; a success is being at the target at the time limit."""
+    env = NavigationEnv(NavigationConfig(n_envs=3, render_depth=False, seed=3, episode_time=0.2, success_rule="hold"))
+    env.reset()
+    env.scene.target[:2] = env.state.position[:2] + torch.tensor([0.1, 0.0, 0.0])  # envs 0, 1 start at the target
+    _, _, terminated, truncated, info = env.step(_hover(env))
+    assert not terminated.any() and not truncated.any() and "episode" not in info
+    for _ in range(3):
+        env.step(_hover(env))
+    env.scene.target[1] = env.state.position[1] + torch.tensor([3.0, 0.0, 0.0])  # env 1 is away at the end
+    env.step(_hover(env))
+    _, _, terminated, truncated, info = env.step(_hover(env))
+    assert truncated.all() and not terminated.any()
+    episode = info["episode"]
+    assert episode["success"].tolist() == [True, False, False]
+    assert episode["time_out"].tolist() == [False, True, True]
+    dt = env.dt
+    arrival = episode["arrival_time"]
+    assert arrival[:2].tolist() == pytest.approx([dt, dt]) and math.isnan(arrival[2].item())
+    assert episode["time"].tolist() == pytest.approx([6 * dt] * 3)
+
+
+def test_cli_lists_the_same_success_rules():
+    from mad import cli
+    from mad.envs.navigation import SUCCESS_RULES
+
+    assert cli.SUCCESS_RULES == SUCCESS_RULES
+
+
+def test_arrival_rule_records_the_arrival_time():
+    env = NavigationEnv(NavigationConfig(n_envs=2, render_depth=False, seed=3))
+    env.reset()
+    env.step(_hover(env))
+    env.scene.target[0] = env.state.position[0] + torch.tensor([0.1, 0.0, 0.0])
+    _, _, _, truncated, info = env.step(_hover(env))
+    assert truncated.tolist() == [True, False]
+    assert info["episode"]["arrival_time"].tolist() == pytest.approx([2 * env.dt])
+    assert info["episode"]["time"].tolist() == pytest.approx([2 * env.dt])
+
+
 def test_leaving_arena_terminates():
     env = NavigationEnv(NavigationConfig(n_envs=2, render_depth=False, seed=4))
     env.reset()
