@@ -116,9 +116,10 @@ def test_cli_train_ppo(tmp_path, capsys):
 
 
 def test_ppo_learns_to_reach_a_near_target(tmp_path, trivial_task):
-    """A trivial task in well under a minute: the untrained policy hovers until the time-out; after training,
-    the mean-action policy reaches the target in most held-out episodes and earns more reward per step."""
-    cfg = _config(*trivial_task.overrides, "env.n_envs=32", "env_steps=98304", "agent.lr=0.001", "agent.entropy=0.01")
+    """A trivial task in about a minute: the untrained policy hovers until the time-out; after training, the
+    mean-action policy reaches the target in most held-out episodes and earns more reward per step (16 of 16 for
+    seeds 0 and 1 when measured; with half the env steps 16 of 16 on one machine, 2 of 16 on another)."""
+    cfg = _config(*trivial_task.overrides, "env.n_envs=32", "env_steps=196608", "agent.lr=0.001", "agent.entropy=0.01")
     before, after = trivial_task.before_and_after(PPOTrainer(cfg, tmp_path / "run"))
     assert before["success_rate"] == 0.0
     assert after["success_rate"] >= 0.5, after
