@@ -413,6 +413,7 @@ class NavigationEnv:
             "out_of_arena": outside[ids] & ~success[ids] & ~collided[ids],
             "time_out": time_out[ids] & ~outside[ids] & ~success[ids] & ~collided[ids],
             "path_length": self.path_length[ids].clone(),
+            "final_distance": (self.state.position[ids] - self.scene.target[ids]).detach().norm(dim=-1),
             "arrival_time": torch.where(
                 self.arrival_step[ids] > 0, self.arrival_step[ids].float() * self.dt, torch.nan
             ),

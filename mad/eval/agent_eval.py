@@ -29,10 +29,10 @@ def evaluate_policy(
 
     Returns the rates of each outcome (they sum to 1), the mean episode return and reward per step (returns
     favour long episodes: under the ``arrival`` rule a success ends one early), mean and peak speed (m/s; peak =
-    the largest over all episodes, mean of the per-episode peaks as ``peak_speed_mean``), path length (m) and
-    episode time (s) over all episodes, and completion time (s; the first arrival at the target) of the successful
-    ones (NaN if none). The same config, seed and policy give the same scores: the global torch RNG is seeded for
-    the duration."""
+    the largest over all episodes, mean of the per-episode peaks as ``peak_speed_mean``), path length (m),
+    distance to the target when the episode ended (m) and episode time (s) over all episodes, and completion time
+    (s; the first arrival at the target) of the successful ones (NaN if none). The same config, seed and policy
+    give the same scores: the global torch RNG is seeded for the duration."""
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
         raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
     with torch.random.fork_rng(devices=[]):  # the policy's own draws (e.g. sampled latents) are seeded too
@@ -73,6 +73,7 @@ def _evaluate(env: NavigationEnv, policy: Callable[[NavigationEnv], Policy], epi
     out["peak_speed"] = float(records["peak_speed"].max())
     out["peak_speed_mean"] = float(records["peak_speed"].mean())
     out["path_length"] = float(records["path_length"].mean())
+    out["final_distance"] = float(records["final_distance"].mean())
     out["episode_time"] = float(records["time"].mean())
     out["completion_time"] = float(records["arrival_time"][success].mean()) if success.any() else float("nan")
     return out

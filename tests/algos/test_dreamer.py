@@ -203,6 +203,44 @@ def test_actor_critic_learns_the_trivial_task_on_the_true_dynamics(trivial_task)
     assert after["collision_rate"] + after["out_of_arena_rate"] <= 0.125, after
 
 
+DYNAMICS_RECIPE = [  # the trivial-task Dreamer recipe (README, "Where the agents stand")
+    "prefill=1000",
+    "prefill_behaviour=wander",
+    "pretrain_updates=300",
+    "env.reward.jerk=0",
+    "env.n_envs=8",
+    "agent.actor_gradient=dynamics",
+    "agent.gamma=0.95",
+    "agent.starts=128",
+    "agent.horizon=16",
+    "agent.actor_lr=3e-4",
+    "model.sensory_scale=1000",
+    "replay.terminal_fraction=0.25",
+    "replay.capacity=20000",
+    "batch_size=16",
+    "sequence_length=16",
+    "replay_ratio=32",
+    "env_steps=8000",
+    "eval_every=100000",
+    "tensorboard=false",
+]
+
+
+def test_dreamer_learns_to_fly_to_a_near_target(tmp_path, trivial_task):
+    """End to end in about two minutes: collect, train the world model online, train the actor in imagination
+    only (the dynamics gradient), act on the posterior. The untrained actor hovers 4.5 m from the target; after
+    1,175 updates the mean-action policy ends its held-out episodes near the target (measured final distance
+    0.48-0.77 m for seeds 0-2, reaching it in most; REINFORCE in the same budget does not leave the ground-dive
+    phase). The arrival itself is not asserted: the reward barely separates 0.5 m from 0.7 m, and the policy
+    oscillates across the success radius between evaluations."""
+    cfg = load_config(DreamerTrainConfig, "dreamer/tiny", [*trivial_task.overrides, *DYNAMICS_RECIPE])
+    before, after = trivial_task.before_and_after(DreamerTrainer(cfg, tmp_path / "run"))
+    assert before["success_rate"] == 0.0 and before["final_distance"] > 4.0, before
+    assert after["final_distance"] < 1.5, after
+    assert after["collision_rate"] + after["out_of_arena_rate"] <= 0.25, after
+    assert after["reward_per_step"] > before["reward_per_step"] + 0.05, (before, after)
+
+
 def test_task_agnostic_model_is_rejected():
     with pytest.raises(ConfigError, match="task_agnostic"):
         _config("mad-dreamer", "model.task_agnostic=true")

@@ -444,6 +444,8 @@ def test_hold_rule_flies_on_past_arrival_and_scores_the_end():
     arrival = episode["arrival_time"]
     assert arrival[:2].tolist() == pytest.approx([dt, dt]) and math.isnan(arrival[2].item())
     assert episode["time"].tolist() == pytest.approx([6 * dt] * 3)
+    # hovering barely moves: env 0 ends ~0.1 m from its target, env 1 ~3 m (its target moved one step before)
+    assert episode["final_distance"][:2].tolist() == pytest.approx([0.1, 3.0], abs=0.05)
 
 
 def test_cli_lists_the_same_success_rules():
