@@ -227,12 +227,12 @@ DYNAMICS_RECIPE = [  # the trivial-task Dreamer recipe (README, "Where the agent
 
 
 def test_dreamer_learns_to_fly_to_a_near_target(tmp_path, trivial_task):
-    """End to end in about two minutes: collect, train the world model online, train the actor in imagination
-    only (the dynamics gradient), act on the posterior. The untrained actor hovers 4.5 m from the target; after
-    1,175 updates the mean-action policy ends its held-out episodes near the target (measured final distance
-    0.48-0.77 m for seeds 0-2, reaching it in most; REINFORCE in the same budget does not leave the ground-dive
-    phase). The arrival itself is not asserted: the reward barely separates 0.5 m from 0.7 m, and the policy
-    oscillates across the success radius between evaluations."""
+    """End to end in about two minutes on one core: collect, train the world model online, train the actor in
+    imagination only (the dynamics gradient), act on the posterior. The untrained actor hovers 4.5 m from the
+    target; after 1,175 updates the mean-action policy ends its held-out episodes near it (probe runs of this
+    recipe, seeds 0 / 1 / 2: final distance 0.51 / 0.55 / 1.51 m, reward per step 0.53 / 0.55 / 0.45 against 0.35;
+    REINFORCE, seed 0: no arrival in 925 updates). Arrival itself is not asserted: the reward barely separates
+    0.5 m from 0.7 m, and the policy swings across the success radius from one evaluation to the next."""
     cfg = load_config(DreamerTrainConfig, "dreamer/tiny", [*trivial_task.overrides, *DYNAMICS_RECIPE])
     before, after = trivial_task.before_and_after(DreamerTrainer(cfg, tmp_path / "run"))
     assert before["success_rate"] == 0.0 and before["final_distance"] > 4.0, before
