@@ -100,7 +100,7 @@ class WorldModelConfig:
             "kl_dynamics", "kl_representation", "free_bits", "recon_scale", "sensory_scale",
             "occupancy_positive_weight", "open_loop_weight",
         ):  # fmt: skip
-            check_range(f"model.{name}", getattr(self, name), 0.0, 1e3)
+            check_range(f"model.{name}", getattr(self, name), 0.0, 1e4)
         check_range("model.open_loop_horizon", self.open_loop_horizon, 1, 1024)
         check_range("model.open_loop_stride", self.open_loop_stride, 1, 1024)
         check_range("model.lr", self.lr, 1e-8, 1.0)
