@@ -5,3 +5,4 @@ env:
 model:
   target: depth
   depth_decoder: "off"
+  sensory_scale: 1000.0  # the depth term is about a third of the grid terms (mad-dreamer/cpu)
