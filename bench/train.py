@@ -3,10 +3,11 @@
     python bench/train.py --algo mad-dreamer dreamer ppo shac --preset cpu --seconds 60 --repeats 3
 
 Each repeat trains a fresh run (in a temporary folder, TensorBoard off) for ``--seconds`` of wall time after its
-first update (the world-model agents first collect their prefill without updating; that phase is not timed),
-and reads the rates off its ``metrics.jsonl`` between the first and the last record. Prints one JSON line per
-algorithm (``{"bench": "train", ...}``) with the medians over repeats. For scale, on this machine kind: DiffAero's
-PPO trains at about 3,900 env-steps/s (n_envs 256, 18x32 camera) and its DreamerV3 at about 6.6 env-steps/s.
+first update (the world-model agents first collect their prefill without updating; that phase is not timed, and
+the Dreamer presets' one-off ``pretrain_updates`` burst after it is skipped), and reads the rates off its
+``metrics.jsonl`` between the first and the last record. Prints one JSON line per algorithm
+(``{"bench": "train", ...}``) with the medians over repeats. For scale, on this machine kind: DiffAero's PPO trains
+at about 3,900 env-steps/s (n_envs 256, 18x32 camera) and its DreamerV3 at about 6.6 env-steps/s.
 """
 
 from __future__ import annotations
@@ -49,6 +50,8 @@ def bench(algo: str, preset: str, seconds: float, repeats: int) -> dict:
     overrides = ["tensorboard=false", f"time_limit_minutes={(seconds + untimed) / 60.0}"]
     if hasattr(base, "save_replay"):  # world-model agents: no replay files, no held-out scoring in the window
         overrides += ["save_replay=false", f"eval_every={10**12}", "log_every=5"]
+    if getattr(base, "pretrain_updates", 0):  # a one-off world-model burst after the prefill, not the steady state
+        overrides.append("pretrain_updates=0")
     runs = []
     for repeat in range(repeats):
         cfg = load_config(algorithm.config, name, [*overrides, f"seed={repeat}"])

@@ -9,7 +9,6 @@ updates at ``replay_ratio`` after ``prefill`` env steps), or is loaded frozen fr
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -21,7 +20,7 @@ from torch.distributions import Independent
 from mad.algos.collect import ReplayWriter, normalise_action
 from mad.algos.ppo import ActorNetworkConfig, GaussianHead
 from mad.algos.replay import ReplayConfig
-from mad.algos.world_model_trainer import build_replay, env_spaces, world_model_step
+from mad.algos.world_model_trainer import build_replay, env_spaces, updates_due, world_model_step
 from mad.config import ConfigError, check_range, from_dict, to_dict
 from mad.envs.navigation import NavigationEnv
 from mad.models.distributions import symlog
@@ -116,10 +115,9 @@ class MADFeatures:
         if not self.trainable:
             return []
         cfg = self.cfg
-        trained = cfg.replay_ratio * max(0, self.collected - cfg.prefill)
-        due = math.floor(trained / (cfg.batch_size * cfg.sequence_length)) - self.updates
+        entries = cfg.batch_size * cfg.sequence_length
         metrics = []
-        for _ in range(max(0, due)):
+        for _ in range(max(0, updates_due(cfg.replay_ratio, self.collected, cfg.prefill, entries, self.updates))):
             batch = self.replay.sample(
                 cfg.batch_size, cfg.sequence_length, self.generator, cfg.replay.terminal_fraction
             )

@@ -126,6 +126,12 @@ def held_out_set(
     return evaluation_set(dataclasses.replace(cfg, env=env, eval_envs=envs, eval_steps=steps, seed=cfg.seed + 1000))
 
 
+def updates_due(replay_ratio: float, collected: int, prefill: int, batch_entries: int, done: int) -> int:
+    """World-model updates owed so that the replayed entries per env step collected after the prefill stay at
+    ``replay_ratio`` (``batch_entries`` = batch size x sequence length per update; ``done`` already run)."""
+    return math.floor(replay_ratio * max(0, collected - prefill) / batch_entries) - done
+
+
 def world_model_step(
     model: WorldModel, optimizer: torch.optim.Optimizer, batch: dict[str, torch.Tensor], where: str, run_dir: Path
 ) -> dict[str, torch.Tensor]:
@@ -221,8 +227,8 @@ class WorldModelTrainer:
 
     def updates_due(self) -> int:
         cfg = self.cfg
-        trained = cfg.replay_ratio * max(0, self.env_steps - cfg.prefill)
-        return math.floor(trained / (cfg.batch_size * cfg.sequence_length)) - self.updates
+        entries = cfg.batch_size * cfg.sequence_length
+        return updates_due(cfg.replay_ratio, self.env_steps, cfg.prefill, entries, self.updates)
 
     def evaluate(self) -> dict[str, float]:
         scores = score_world_model(self.model, self.eval_batch, self.cfg.context, self.cfg.horizon)
