@@ -158,7 +158,10 @@ def apply_overrides(cfg: T, overrides: typing.Sequence[str]) -> T:
         if keys[-1] not in node:
             known = ", ".join(sorted(node))
             raise ConfigError(f"unknown config key {key!r} in override {item!r}; known here: {known}")
-        node[keys[-1]] = yaml.safe_load(raw)
+        value = yaml.safe_load(raw)
+        if isinstance(node[keys[-1]], str) and not isinstance(value, str):
+            value = raw.strip()  # a string key takes the text as written (YAML 1.1 reads off / no / on as booleans)
+        node[keys[-1]] = value
     return from_dict(type(cfg), data)
 
 

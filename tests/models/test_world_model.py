@@ -7,7 +7,7 @@ import dataclasses
 import pytest
 import torch
 
-from mad.config import ConfigError
+from mad.config import ConfigError, load_config
 from mad.models.distributions import categorical_kl
 from mad.models.rssm import index
 from mad.models.world_model import OPEN_LOOP_HEADS, Spaces, WorldModel, WorldModelConfig
@@ -74,6 +74,15 @@ def test_invalid_variants():
         WorldModelConfig(target="pixels")
     with pytest.raises(ConfigError, match="depth_decoder"):
         WorldModelConfig(target="depth", depth_decoder="detached")
+
+
+def test_string_overrides_keep_their_text():
+    """YAML 1.1 reads ``off`` as false; a string field takes the override as written, and a bad word still
+    names the field and its choices."""
+    cfg = load_config(WorldModelConfig, overrides=["depth_decoder=detached", "depth_decoder=off"])
+    assert cfg.depth_decoder == "off"
+    with pytest.raises(ConfigError, match=r"model\.depth_decoder.*'no'"):
+        load_config(WorldModelConfig, overrides=["depth_decoder=no"])
 
 
 def test_task_agnostic_model_ignores_target_velocity():
