@@ -116,8 +116,9 @@ class MADFeatures:
             return []
         cfg = self.cfg
         entries = cfg.batch_size * cfg.sequence_length
+        due = updates_due(cfg.replay_ratio, self.collected, cfg.prefill, entries, self.updates)
         metrics = []
-        for _ in range(max(0, updates_due(cfg.replay_ratio, self.collected, cfg.prefill, entries, self.updates))):
+        for _ in range(max(0, due)):
             batch = self.replay.sample(
                 cfg.batch_size, cfg.sequence_length, self.generator, cfg.replay.terminal_fraction
             )
