@@ -7,8 +7,11 @@ image (``target="depth"``, the vanilla DreamerV3 baseline), the sensory vector, 
 Loss (summed over voxels / pixels / dimensions, averaged over batch and time)::
 
     L = recon + 0.5 max(1, KL[sg(q) || p]) + 0.1 max(1, KL[q || sg(p)])
-    recon = BCE(occ_hat, occ) on visible voxels + BCE(vis_hat, vis) + symlog-MSE(sensory)
+    recon = g [BCE(occ_hat, occ) on visible voxels + BCE(vis_hat, vis)] + s symlog-MSE(sensory)
             + two-hot CE(reward) + BCE(continue)          (free bits per sample and step)
+
+with the grid and sensory weights g = ``grid_scale``, s = ``sensory_scale`` (1 in the paper); the logged terms
+include their weights.
 
 Open-loop term (``open_loop_weight`` > 0; PlaNet's overshooting on the low-dimensional heads, not in DreamerV3 or
 the paper): from the posterior at every ``open_loop_stride``-th step the prior is rolled ``open_loop_horizon`` steps
@@ -72,6 +75,7 @@ class WorldModelConfig:
     kl_representation: float = 0.1
     free_bits: float = 1.0
     recon_scale: float = 1.0
+    grid_scale: float = 1.0  # weight of the occupancy and visibility terms (4,000 voxels each) in the reconstruction
     sensory_scale: float = 1.0  # weight of the sensory term inside the reconstruction (grid terms sum 8,000 voxels)
     occupancy_positive_weight: float = 1.0  # BCE weight of occupied (visible) voxels; 1 = paper eq. (10)
     open_loop_weight: float = 0.0  # weight of the open-loop prior's sensory / reward / continuation loss; 0: off
@@ -97,7 +101,7 @@ class WorldModelConfig:
         check_range("model.unimix", self.unimix, 0.0, 1.0)
         check_range("model.reward_bins", self.reward_bins, 2, 4096)
         for name in (
-            "kl_dynamics", "kl_representation", "free_bits", "recon_scale", "sensory_scale",
+            "kl_dynamics", "kl_representation", "free_bits", "recon_scale", "grid_scale", "sensory_scale",
             "occupancy_positive_weight", "open_loop_weight",
         ):  # fmt: skip
             check_range(f"model.{name}", getattr(self, name), 0.0, 1e4)
@@ -233,10 +237,9 @@ class WorldModel(nn.Module):
             occupancy_bce = F.binary_cross_entropy_with_logits(
                 out["occupancy"], batch["occupancy"].to(dtype), reduction="none", pos_weight=weight
             )
-            terms["occupancy"] = (occupancy_bce * visible).sum(-1)  # only voxels seen so far (eq. 10)
-            terms["visibility"] = F.binary_cross_entropy_with_logits(out["visibility"], visible, reduction="none").sum(
-                -1
-            )
+            visibility_bce = F.binary_cross_entropy_with_logits(out["visibility"], visible, reduction="none")
+            terms["occupancy"] = cfg.grid_scale * (occupancy_bce * visible).sum(-1)  # only voxels seen so far (eq. 10)
+            terms["visibility"] = cfg.grid_scale * visibility_bce.sum(-1)
         if "depth" in out:
             terms["depth"] = (out["depth"] - batch["depth"] / self.spaces.max_range).square().sum((-2, -1))
         terms.update(self._low_dimensional_losses(out, batch))

@@ -208,6 +208,25 @@ def test_occupancy_positive_weight_scales_only_occupied_voxels():
     assert torch.allclose(terms[3.0, False], terms[1.0, False])
 
 
+def test_grid_scale_weights_only_the_map_terms():
+    """The same weights and samples at grid weights 1 and 0.25: both map terms shrink 4x, the total by exactly what
+    they lost, and no other term moves."""
+    batch = _batch()
+    metrics = {}
+    for scale in (1.0, 0.25):
+        torch.manual_seed(0)
+        total, metrics[scale], _ = WorldModel(dataclasses.replace(TINY, grid_scale=scale), SPACES).loss(batch)
+        metrics[scale]["total"] = total
+    full, quarter = metrics[1.0], metrics[0.25]
+    maps = ("loss/occupancy", "loss/visibility")
+    for name in maps:
+        assert torch.allclose(quarter[name], 0.25 * full[name]) and full[name] > 0
+    for name in set(full) - {*maps, "total", "loss/total"}:
+        assert torch.equal(quarter[name], full[name]), name
+    lost = 0.75 * (full["loss/occupancy"] + full["loss/visibility"])
+    assert torch.allclose(quarter["total"], full["total"] - lost, rtol=1e-5)
+
+
 def test_conv_grid_head_lays_levels_out_like_the_grid():
     """With zero weights the conv head's logits are its output biases, one per (map, level) channel: voxel v
     (index ``(ix * Y + iy) * Z + iz``, the grid's layout) must get the bias of level ``v % Z`` of its map."""
