@@ -3,11 +3,12 @@
 # hour; each change is measured in README, "Where the agents stand".
 extends: wm/cpu
 model:
-  # The grid terms sum ~1,500 nats per entry against ~0.3 for the 9-d sensory vector: at x1 the latent keeps the map
-  # and loses the velocity (0.57 m/s error) and imagined rewards ignore the actions; x100 still left 0.73 m/s after
-  # 30 minutes. x3000 (the grids outweigh depth about 3x, and DreamerV3 needs x1000 on depth) is what the tiny
-  # MAD-Dreamer reached the trivial task's target with.
-  sensory_scale: 3000.0
+  # Loss balance as DreamerV3's on depth (dreamer/cpu): in 60-minute cpu runs the grid terms summed ~1,000 nats per
+  # entry against ~8 for the depth term, the weighted sensory term and the KL ~4-8. At grid weight 1 the sequence
+  # model was shaped by the maps alone and imagination under-predicted climbing (gain 0.12-0.47 against 0.6-1.1).
+  grid_scale: 0.01
+  # At x1 the 9-d sensory term (~0.01 nats) is lost beside the maps and imagined rewards ignore the actions.
+  sensory_scale: 1000.0
 agent:
   units: 256
   layers: 2
