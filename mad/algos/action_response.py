@@ -5,8 +5,8 @@ From held-out episodes filtered by the posterior for ``settle`` hovering steps, 
 simulator and in the model's prior. The score per axis is the local velocity along that axis at the end, simulated
 and decoded from the prior, and their ratio (the *gain*; 1 when the model predicts the simulated velocity change, 0
 when it ignores the command). Imagined actor-critic learning has nothing to optimise where the gain is near 0: a
-30-minute ``cpu`` MAD-Dreamer model had gains of -0.11 to 0.24, the DreamerV3 one 0.08 for climbing (README,
-"Where the agents stand"). Latents are sampled by default, as imagination does.
+30-minute ``cpu`` MAD-Dreamer model had gains of -0.11 to 0.24, the DreamerV3 one 0.08 for climbing
+(docs/agents.md). Latents are sampled by default, as imagination does.
 """
 
 from __future__ import annotations

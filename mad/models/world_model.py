@@ -18,8 +18,7 @@ the paper): from the posterior at every ``open_loop_stride``-th step the prior i
 on the actions taken, and its sensory, reward and continuation predictions are scored like the reconstruction.
 Why: the one-step KL can sit inside the free bits without using the action (a command moves the thrust by ~9 % per
 step through the actuation lag, and a collective-thrust command does not show in the sensory vector at all).
-Measured: lower held-out open-loop velocity errors, no larger action-response gains (README, "Where the agents
-stand").
+Measured: lower held-out open-loop velocity errors, no larger action-response gains (docs/agents.md).
 
 Variants (one switch each, :class:`WorldModelConfig`): the reconstruction ``target``; ``sensory_encoder`` off
 (depth-only input); ``sensory_decoder`` on ``attached`` or ``detached`` (h, z) (the paper's reconstruction study);

@@ -161,7 +161,7 @@ def test_actor_critic_learns_the_trivial_task_on_the_true_dynamics(trivial_task)
     the world model, the actor reading the true 9-d proprioception: 600 updates of 128 x 16 steps take the
     untrained hovering actor to reaching the target (measured: 16, 16 and 15 of 16 for seeds 0-2). Jerk weight 0 and
     gamma 0.95: with the paper's jerk term the REINFORCE gradient shrinks the standard deviation to its floor within
-    ~100 updates and the task is not solved in 1,000 (README, "Where the agents stand"). With 32 trajectories per
+    ~100 updates and the task is not solved in 1,000 (docs/agents.md). With 32 trajectories per
     update it learns for one seed in three, and an actor learning rate of 1e-3 reaches 16 of 16 and loses it again."""
     from mad.algos.collect import denormalise_action
     from mad.envs.navigation import NavigationEnv
@@ -203,7 +203,7 @@ def test_actor_critic_learns_the_trivial_task_on_the_true_dynamics(trivial_task)
     assert after["collision_rate"] + after["out_of_arena_rate"] <= 0.125, after
 
 
-DYNAMICS_RECIPE = [  # the trivial-task Dreamer recipe (README, "Where the agents stand")
+DYNAMICS_RECIPE = [  # the trivial-task Dreamer recipe (docs/agents.md)
     "prefill=1000",
     "prefill_behaviour=wander",
     "pretrain_updates=300",

@@ -1,11 +1,11 @@
 # MAD-Dreamer on 2 CPU cores: the cpu world model plus a 256-unit actor-critic imagining 256 x 16 steps per update.
 # Departs from the paper's recipe (paper.yaml keeps it) where 2 cores showed the paper's settings do not learn in an
-# hour; each change is measured in README, "Where the agents stand".
+# hour; each change is measured in docs/agents.md.
 extends: wm/cpu
 model:
   # Loss balance as DreamerV3's on depth (dreamer/cpu): in 60-minute cpu runs the grid terms summed ~1,000 nats per
-  # entry against ~8 for the depth term, the weighted sensory term and the KL ~4-8. At grid weight 1 the sequence
-  # model was shaped by the maps alone and imagination under-predicted climbing (gain 0.12-0.47 against 0.6-1.1).
+  # entry against ~8 for the depth term, the weighted sensory term and the KL ~4-8. At grid weight 1 imagination
+  # under-predicted climbing (gain 0.12-0.47 against 0.6-1.1) and the agent crashed; balanced, gains reached 0.6-1.2.
   grid_scale: 0.01
   # At x1 the 9-d sensory term (~0.01 nats) is lost beside the maps and imagined rewards ignore the actions.
   sensory_scale: 1000.0
