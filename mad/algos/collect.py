@@ -91,7 +91,7 @@ class Collector:
 
     The policy sees the env's observation plus ``is_first`` [n_envs] bool (true where the observation starts an
     episode), so recurrent policies know where to reset their state. Finished episodes' records (success,
-    collision, return, speeds) accumulate until read with :meth:`pop_stats`."""
+    collision, return, speeds) and the reward terms accumulate until read with :meth:`pop_stats`."""
 
     def __init__(self, env: NavigationEnv, replay: Replay, policy: Callable[[dict[str, Tensor]], Tensor]):
         self.env, self.policy = env, policy
@@ -110,5 +110,5 @@ class Collector:
         self.obs = obs
 
     def pop_stats(self) -> dict[str, float]:
-        """Means over the episodes finished since the last call (empty if none)."""
+        """Means over the steps and the episodes finished since the last call (see :meth:`EpisodeStats.pop`)."""
         return self._episodes.pop()

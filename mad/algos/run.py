@@ -1,5 +1,5 @@
 """Run-directory plumbing shared by every trainer: the folder checks, the saved config, the file names, the
-wall-clock bookkeeping of a training loop, episode statistics and the progress-bar summary."""
+wall-clock bookkeeping of a training loop, episode and reward-term statistics and the progress-bar summary."""
 
 from __future__ import annotations
 
@@ -71,23 +71,34 @@ class RunClock:
 
 
 class EpisodeStats:
-    """Accumulates the env's finished-episode records (``info["episode"]``) until :meth:`pop` averages them."""
+    """Accumulates the env's finished-episode records (``info["episode"]``) and its per-step unweighted reward
+    terms (``info["reward_terms"]``) until :meth:`pop` averages them."""
 
     def __init__(self) -> None:
         self._episodes: list[dict[str, Tensor]] = []
+        self._term_sums: dict[str, Tensor] = {}
+        self._term_steps = 0
 
     def add(self, info: dict) -> None:
         if "episode" in info:
             self._episodes.append(info["episode"])
+        terms = info.get("reward_terms", {})
+        for name, term in terms.items():
+            total = term.detach().double().sum()
+            self._term_sums[name] = self._term_sums[name] + total if name in self._term_sums else total
+        if terms:
+            self._term_steps += next(iter(terms.values())).numel()
 
     def pop(self) -> dict[str, float]:
-        """Means over the episodes finished since the last call (empty if none)."""
-        if not self._episodes:
-            return {}
-        merged = {key: torch.cat([e[key].float() for e in self._episodes]) for key in EPISODE_KEYS}
+        """Since the last call: ``reward/<term>``, each unweighted reward term's mean per env step, and the means
+        of the finished episodes' records as ``episode/<key>`` (absent if none ended)."""
+        out = {f"reward/{name}": float(total) / self._term_steps for name, total in self._term_sums.items()}
+        self._term_sums, self._term_steps = {}, 0
+        if self._episodes:
+            merged = {key: torch.cat([e[key].float() for e in self._episodes]) for key in EPISODE_KEYS}
+            out.update({f"episode/{key}": float(value.mean()) for key, value in merged.items()})
+            out["episode/count"] = float(merged["return"].numel())
         self._episodes = []
-        out = {f"episode/{key}": float(value.mean()) for key, value in merged.items()}
-        out["episode/count"] = float(merged["return"].numel())
         return out
 
 

@@ -39,12 +39,17 @@ from mad.sim.scene import Scene, SceneConfig, generate_scene
 
 PROPRIOCEPTION_DIM = 9
 SUCCESS_RULES = ("arrival", "hold")
-REWARD_TERMS = ("survival", "collision", "velocity", "position", "height", "approach", "avoid", "jerk")
+REWARD_TERMS = ("survival", "collision", "velocity", "position", "height", "approach", "avoid", "jerk", "exit")
 
 
 @dataclass
 class RewardConfig:
-    """Weights of paper eq. (3); the survival term is the constant r_srvl = ``survival`` per step."""
+    """Weights of paper eq. (3); the survival term is the constant r_srvl = ``survival`` per step.
+
+    ``exit`` is not in the paper: the weight of -1 on a step that leaves the arena without colliding. The paper does
+    not say what leaving costs; at the default 0 an exit only ends the flight, which makes drifting out through an
+    edge the depth camera cannot see as cheap as hovering.
+    """
 
     survival: float = 0.3
     collision: float = 5.0
@@ -54,6 +59,7 @@ class RewardConfig:
     approach: float = 0.6
     avoid: float = 0.3
     jerk: float = 0.005
+    exit: float = 0.0
 
     def __post_init__(self) -> None:
         for name in REWARD_TERMS:
@@ -126,12 +132,14 @@ def navigation_reward(
     max_speed: Tensor,
     weights: RewardConfig,
 ) -> tuple[Tensor, dict[str, Tensor]]:
-    """Paper eq. (3)-(6) for the transition that ended in ``state``; returns (total [n], unweighted terms)."""
+    """Paper eq. (3)-(6), plus the exit term, for the transition that ended in ``state``; returns (total [n],
+    unweighted terms)."""
     p, v = state.position, state.velocity
     target = scene.target
     terms = {
         "survival": torch.full_like(p[:, 0], weights.survival),
         "collision": -collided.to(p.dtype),
+        "exit": -(outside_arena(p, scene) & ~collided).to(p.dtype),
         "velocity": -F.smooth_l1_loss(
             safe_norm(target_velocity(p, target, max_speed) - v), torch.zeros_like(p[:, 0]), reduction="none"
         ),
@@ -142,6 +150,11 @@ def navigation_reward(
     terms["approach"], terms["avoid"] = approach_avoid(p, v, scene)
     total = terms["survival"] + sum(getattr(weights, name) * terms[name] for name in REWARD_TERMS[1:])
     return total, terms
+
+
+def outside_arena(position: Tensor, scene: Scene) -> Tensor:
+    """Whether each position [n, 3] lies outside its scene's arena box [n] (bool): leaving it ends the episode."""
+    return ((position < scene.arena_low) | (position > scene.arena_high)).any(-1)
 
 
 def approach_avoid(position: Tensor, velocity: Tensor, scene: Scene) -> tuple[Tensor, Tensor]:
@@ -185,7 +198,7 @@ def transition(
     collided = scene.sdf(state.position[:, None])[:, 0] <= drone_radius
     reward, terms = navigation_reward(state, previous.thrust, command, collided, scene, max_speed, weights)
     distance = (state.position - scene.target).detach().norm(dim=-1)
-    outside = ((state.position < scene.arena_low) | (state.position > scene.arena_high)).any(-1)
+    outside = outside_arena(state.position, scene)
     success = (distance <= success_radius) & ~collided
     return state, reward, terms, collided, outside, success
 

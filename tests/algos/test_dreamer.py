@@ -19,6 +19,7 @@ from mad.algos.dreamer_trainer import DreamerTrainConfig, DreamerTrainer
 from mad.algos.run import CHECKPOINT
 from mad.cli import main
 from mad.config import ConfigError, load_config
+from mad.envs.navigation import REWARD_TERMS
 from mad.eval.agent_eval import evaluate_policy
 from mad.models.rssm import State
 from mad.models.world_model import WorldModel, WorldModelConfig
@@ -267,6 +268,7 @@ def test_train_checkpoint_and_eval(tmp_path, algo):
     records = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
     logged = set().union(*records)
     assert {"agent/actor_loss", "agent/critic_loss", "agent/entropy", "loss/total", "env_steps_per_s"} <= logged
+    assert {f"reward/{name}" for name in REWARD_TERMS} <= logged
     model, _ = load_world_model(tmp_path / "run" / CHECKPOINT)
     assert (model.cfg.target == "grids") == (algo == "mad-dreamer")
     policy, cfg = load_agent(tmp_path / "run" / CHECKPOINT)

@@ -13,6 +13,7 @@ from mad.algos.ppo_trainer import PPOTrainConfig, PPOTrainer
 from mad.algos.run import CHECKPOINT
 from mad.cli import main
 from mad.config import ConfigError, load_config
+from mad.envs.navigation import REWARD_TERMS
 from mad.eval.agent_eval import evaluate_policy
 from mad.utils.checkpoint import load_checkpoint
 
@@ -84,6 +85,7 @@ def test_train_checkpoint_resume_and_eval(tmp_path):
     assert first.updates == 8 and first.env_steps == 1024
     records = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
     assert {"loss/policy", "loss/value", "agent/entropy", "agent/approx_kl", "env_steps_per_s"} <= set(records[-1])
+    assert {f"reward/{name}" for name in REWARD_TERMS} <= set(records[-1])
     saved = load_checkpoint(run / CHECKPOINT)
     resumed = PPOTrainer(_config("env_steps=1536"), run, resume=True)
     assert (resumed.env_steps, resumed.updates) == (1024, 8)

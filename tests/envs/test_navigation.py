@@ -13,6 +13,7 @@ from hypothesis import strategies as st
 
 from mad.config import ConfigError, load_config
 from mad.envs.navigation import (
+    REWARD_TERMS,
     NavigationConfig,
     NavigationEnv,
     RewardConfig,
@@ -120,6 +121,7 @@ def reference_terms(p, v, prev, cmd, collided, target, vmax, spheres):
         "jerk": -sum(x * x for x in _sub(cmd, prev)),
         "approach": best[0],
         "avoid": best[1],
+        "exit": 0.0,  # every case lies inside the +-50 m arena
     }
 
 
@@ -148,7 +150,7 @@ def _batch():
 def test_reward_terms_match_hand_computation():
     state, prev, cmd, collided, vmax, scene = _batch()
     total, terms = navigation_reward(state, prev, cmd, collided, scene, vmax, RewardConfig())
-    assert set(terms) == {"survival", "collision", "velocity", "position", "height", "approach", "avoid", "jerk"}
+    assert set(terms) == set(REWARD_TERMS)
     for i, case in enumerate(CASES):
         expected = reference_terms(*case[:5], TARGET, case[5], SPHERES)
         for name, value in expected.items():
@@ -187,6 +189,42 @@ def test_reward_weights_are_applied():
     expected = 0.7 + sum(getattr(weights, k) * terms[k] for k in PAPER_WEIGHTS)
     torch.testing.assert_close(total, expected)
     assert (terms["survival"] == 0.7).all()
+
+
+def test_exit_term_marks_leaving_the_arena_without_a_collision():
+    n = 4
+    scene = sphere_scene([], [], TARGET, n)
+    scene.arena_low[:] = torch.tensor([-5.0, -3.0, 0.0], dtype=F64)
+    scene.arena_high[:] = torch.tensor([20.0, 3.0, 8.0], dtype=F64)
+    # inside; beyond the side; beyond the ceiling; below the ground (a collision, not an exit)
+    position = torch.tensor([[0.0, 2.9, 1.0], [0.0, -3.1, 1.0], [5.0, 0.0, 8.2], [0.0, 0.0, -0.1]], dtype=F64)
+    state = QuadState(
+        position, torch.zeros(n, 3, dtype=F64), torch.zeros(n, 3, dtype=F64), torch.tensor([[1.0, 0.0]]).expand(n, 2)
+    )
+    collided = torch.tensor([False, False, False, True])
+    vmax = torch.full((n,), 3.0, dtype=F64)
+    paper, terms = navigation_reward(state, state.thrust, state.thrust, collided, scene, vmax, RewardConfig())
+    assert terms["exit"].tolist() == [0.0, -1.0, -1.0, 0.0]
+    punished, _ = navigation_reward(state, state.thrust, state.thrust, collided, scene, vmax, RewardConfig(exit=5.0))
+    torch.testing.assert_close(paper - punished, torch.tensor([0.0, 5.0, 5.0, 0.0], dtype=F64))
+
+
+def test_an_exit_terminates_with_its_penalty():
+    cfg = NavigationConfig(n_envs=2, render_depth=False, seed=4, reward=RewardConfig(exit=5.0))
+    env = NavigationEnv(cfg)
+    env.reset()
+    env.state.position[0, 1] = env.scene.arena_high[0, 1] + 0.05  # just past the side, in the air
+    _, reward, terminated, truncated, info = env.step(_hover(env))
+    assert terminated.tolist() == [True, False] and not truncated.any()
+    assert info["reward_terms"]["exit"].tolist() == [-1.0, 0.0]
+    assert info["episode"]["out_of_arena"].tolist() == [True]
+    weights = cfg.reward
+    for i in range(2):
+        total = sum(
+            (1.0 if name == "survival" else getattr(weights, name)) * info["reward_terms"][name][i]
+            for name in REWARD_TERMS
+        )
+        assert reward[i].item() == pytest.approx(total.item(), abs=1e-5)
 
 
 def test_reward_without_obstacles_has_no_approach_terms():
