@@ -15,7 +15,17 @@ from mad.config import save_config
 CHECKPOINT = "checkpoint.pt"
 REPLAY = "replay.pt"
 CONFIG = "config.yaml"
-EPISODE_KEYS = ("return", "success", "collision", "time_out", "out_of_arena", "mean_speed", "peak_speed", "length")
+EPISODE_KEYS = (
+    "return",
+    "success",
+    "collision",
+    "time_out",
+    "out_of_arena",
+    "mean_speed",
+    "peak_speed",
+    "length",
+    "final_distance",
+)
 
 
 def prepare_run_dir(run_dir: str | Path, cfg, resume: bool) -> Path:
