@@ -47,8 +47,8 @@ class RewardConfig:
     """Weights of paper eq. (3); the survival term is the constant r_srvl = ``survival`` per step.
 
     ``exit`` is not in the paper: the weight of -1 on a step that leaves the arena without colliding. The paper does
-    not say what leaving costs; at the default 0 an exit only ends the flight, which makes drifting out through an
-    edge the depth camera cannot see as cheap as hovering.
+    not say what leaving costs; at the default 0 an exit only ends the flight. At 5 the ``cpu`` Dreamers stopped
+    leaving the margin-free arena sideways and hovered instead (docs/agents.md).
     """
 
     survival: float = 0.3
