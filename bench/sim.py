@@ -18,7 +18,7 @@ import time
 
 import torch
 
-from mad.envs.navigation import NavigationConfig, NavigationEnv, navigation_reward
+from mad.envs.navigation import NavigationConfig, NavigationEnv, navigation_reward, outside_arena
 from mad.sim import dynamics
 from mad.sim.frames import body_rotation, local_to_world, yaw_rotation
 from mad.sim.geometry import ground_ray_hit
@@ -55,7 +55,10 @@ def split_physics(env: NavigationEnv, steps: int) -> dict[str, float]:
 
     def reward_only(state, previous_thrust, command):
         collided = env.scene.sdf(state.position[:, None])[:, 0] <= cfg.drone_radius
-        return navigation_reward(state, previous_thrust, command, collided, env.scene, env.max_speed, cfg.reward)
+        outside = outside_arena(state.position, env.scene)
+        return navigation_reward(
+            state, previous_thrust, command, collided, outside, env.scene, env.max_speed, cfg.reward
+        )
 
     run_dynamics, run_reward = compiled(dynamics_only), compiled(reward_only)
     action = steer(env, env.obs)

@@ -94,8 +94,7 @@ class EpisodeStats:
             self._episodes.append(info["episode"])
         terms = info.get("reward_terms", {})
         for name, term in terms.items():
-            total = term.detach().double().sum()
-            self._term_sums[name] = self._term_sums[name] + total if name in self._term_sums else total
+            self._term_sums[name] = self._term_sums.get(name, 0.0) + term.detach().sum(dtype=torch.float64)
         if terms:
             self._term_steps += next(iter(terms.values())).numel()
 

@@ -128,18 +128,19 @@ def navigation_reward(
     previous_thrust: Tensor,
     command: Tensor,
     collided: Tensor,
+    outside: Tensor,
     scene: Scene,
     max_speed: Tensor,
     weights: RewardConfig,
 ) -> tuple[Tensor, dict[str, Tensor]]:
-    """Paper eq. (3)-(6), plus the exit term, for the transition that ended in ``state``; returns (total [n],
-    unweighted terms)."""
+    """Paper eq. (3)-(6), plus the exit term, for the transition that ended in ``state`` (``collided`` and
+    ``outside`` the arena [n] bool); returns (total [n], unweighted terms)."""
     p, v = state.position, state.velocity
     target = scene.target
     terms = {
         "survival": torch.full_like(p[:, 0], weights.survival),
         "collision": -collided.to(p.dtype),
-        "exit": -(outside_arena(p, scene) & ~collided).to(p.dtype),
+        "exit": -(outside & ~collided).to(p.dtype),
         "velocity": -F.smooth_l1_loss(
             safe_norm(target_velocity(p, target, max_speed) - v), torch.zeros_like(p[:, 0]), reduction="none"
         ),
@@ -196,9 +197,9 @@ def transition(
     command = local_to_world(command_local, yaw_rotation(previous.heading))
     state = dynamics.step(previous, command, params, dynamics_cfg)
     collided = scene.sdf(state.position[:, None])[:, 0] <= drone_radius
-    reward, terms = navigation_reward(state, previous.thrust, command, collided, scene, max_speed, weights)
-    distance = (state.position - scene.target).detach().norm(dim=-1)
     outside = outside_arena(state.position, scene)
+    reward, terms = navigation_reward(state, previous.thrust, command, collided, outside, scene, max_speed, weights)
+    distance = (state.position - scene.target).detach().norm(dim=-1)
     success = (distance <= success_radius) & ~collided
     return state, reward, terms, collided, outside, success
 

@@ -18,6 +18,7 @@ from mad.envs.navigation import (
     NavigationEnv,
     RewardConfig,
     navigation_reward,
+    outside_arena,
     target_velocity,
 )
 from mad.sim.camera import CameraConfig
@@ -135,6 +136,7 @@ CASES = [
     (_vec(9.7, 0.8, 1.9), _vec(0.1, 0.1, 0), _vec(0, 0, 9.81), _vec(0.5, 0, 9), False, 3.0),  # near target
     (_vec(0.5, 0.5, 1), _vec(2, 1.5, 0), _vec(0, 0, 9.81), _vec(0, 0, 9.81), False, 6.0),  # approaches both
 ]
+INSIDE = torch.zeros(len(CASES), dtype=torch.bool)  # every case lies inside the +-50 m arena
 
 
 def _batch():
@@ -149,7 +151,7 @@ def _batch():
 
 def test_reward_terms_match_hand_computation():
     state, prev, cmd, collided, vmax, scene = _batch()
-    total, terms = navigation_reward(state, prev, cmd, collided, scene, vmax, RewardConfig())
+    total, terms = navigation_reward(state, prev, cmd, collided, INSIDE, scene, vmax, RewardConfig())
     assert set(terms) == set(REWARD_TERMS)
     for i, case in enumerate(CASES):
         expected = reference_terms(*case[:5], TARGET, case[5], SPHERES)
@@ -163,7 +165,7 @@ def test_reward_hand_numbers_head_on():
     # Case 0 by hand: p_rel = (2.5, 0, 0), v = (2, 0, 0) all along p_rel: r_app = -2 e^-2.5, r_avoid = 0;
     # v_tar = 3 * (10, 1, 1) / |(10, 1, 1)|; sphere 1 is perpendicular to v (v . p_rel = 0): not approached.
     state, prev, cmd, collided, vmax, scene = _batch()
-    _, terms = navigation_reward(state, prev, cmd, collided, scene, vmax, RewardConfig())
+    _, terms = navigation_reward(state, prev, cmd, collided, INSIDE, scene, vmax, RewardConfig())
     assert terms["approach"][0].item() == pytest.approx(-2 * math.exp(-2.5))
     assert terms["avoid"][0].item() == pytest.approx(0.0, abs=1e-6)
     v_tar = [3 * x / math.sqrt(102) for x in (10, 1, 1)]
@@ -185,7 +187,7 @@ def test_reward_weights_are_applied():
     weights = RewardConfig(
         survival=0.7, collision=2.0, velocity=0.3, position=1.5, height=0.1, approach=2.0, avoid=0.9, jerk=0.01
     )
-    total, terms = navigation_reward(state, prev, cmd, collided, scene, vmax, weights)
+    total, terms = navigation_reward(state, prev, cmd, collided, INSIDE, scene, vmax, weights)
     expected = 0.7 + sum(getattr(weights, k) * terms[k] for k in PAPER_WEIGHTS)
     torch.testing.assert_close(total, expected)
     assert (terms["survival"] == 0.7).all()
@@ -203,9 +205,13 @@ def test_exit_term_marks_leaving_the_arena_without_a_collision():
     )
     collided = torch.tensor([False, False, False, True])
     vmax = torch.full((n,), 3.0, dtype=F64)
-    paper, terms = navigation_reward(state, state.thrust, state.thrust, collided, scene, vmax, RewardConfig())
+    outside = outside_arena(position, scene)
+    assert outside.tolist() == [False, True, True, True]
+    paper, terms = navigation_reward(state, state.thrust, state.thrust, collided, outside, scene, vmax, RewardConfig())
     assert terms["exit"].tolist() == [0.0, -1.0, -1.0, 0.0]
-    punished, _ = navigation_reward(state, state.thrust, state.thrust, collided, scene, vmax, RewardConfig(exit=5.0))
+    punished, _ = navigation_reward(
+        state, state.thrust, state.thrust, collided, outside, scene, vmax, RewardConfig(exit=5.0)
+    )
     torch.testing.assert_close(paper - punished, torch.tensor([0.0, 5.0, 5.0, 0.0], dtype=F64))
 
 
@@ -240,6 +246,7 @@ def test_reward_without_obstacles_has_no_approach_terms():
         state,
         state.thrust,
         state.thrust,
+        torch.zeros(n, dtype=torch.bool),
         torch.zeros(n, dtype=torch.bool),
         scene,
         torch.full((n,), 3.0, dtype=F64),
