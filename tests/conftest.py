@@ -3,9 +3,16 @@
 - The suite uses small batches, where intra-op threading only adds overhead on a shared 2-core machine.
 - Hypothesis runs derandomized, so a failure reproduces on every run.
 - ``trivial_task``: the task every learner's learning test solves, and a before / after evaluation of a trainer.
+- Learning tests (marker ``learning``) take a ``learning_seed``: seed 0 by default, a sweep with
+  ``--learning-seeds 0-7``; ``--learning-log=F.jsonl`` appends each run's figures to a file, and
+  ``--frozen-learners`` turns every optimiser step into a no-op, the control under which each of them must fail.
+  The sweep the recipes were verified with: ``pytest -n 2 -m learning --learning-seeds 0-7 --learning-log=s.jsonl``.
 """
 
 import dataclasses
+import json
+import os
+from typing import ClassVar
 
 import pytest
 import torch
@@ -14,6 +21,61 @@ from hypothesis import settings
 torch.set_num_threads(1)
 settings.register_profile("mad", derandomize=True, deadline=None)
 settings.load_profile("mad")
+
+
+def pytest_addoption(parser):
+    group = parser.getgroup("learning tests")
+    group.addoption("--learning-seeds", default="0", help="seeds of every learning test: '0-7', '0,3' or '5'")
+    group.addoption("--learning-log", default=None, help="append each learning run's figures to this JSONL file")
+    group.addoption("--frozen-learners", action="store_true", help="control: every optimiser step does nothing")
+
+
+def pytest_configure(config):
+    config.addinivalue_line("markers", "learning: trains an agent or a model and asserts that it improved")
+
+
+def _seeds(text: str) -> list[int]:
+    seeds = []
+    for part in text.split(","):
+        low, _, high = part.strip().partition("-")
+        if not low.isdigit() or (high and not high.isdigit()):
+            raise pytest.UsageError(f"--learning-seeds={text!r}: expected seeds like '0-7', '0,3' or '5'")
+        seeds.extend(range(int(low), int(high or low) + 1))
+    return seeds
+
+
+def pytest_generate_tests(metafunc):
+    if "learning_seed" in metafunc.fixturenames:
+        seeds = _seeds(metafunc.config.getoption("learning_seeds"))
+        metafunc.parametrize("learning_seed", seeds, ids=[f"seed{s}" for s in seeds])
+
+
+def pytest_collection_modifyitems(config, items):
+    """Learning tests first: they take minutes, so under pytest-xdist they start at once and the short tests fill
+    the other workers around them."""
+    items.sort(key=lambda item: item.get_closest_marker("learning") is None)
+
+
+@pytest.fixture(autouse=True)
+def _frozen_learners(request, monkeypatch):
+    if request.config.getoption("frozen_learners"):
+        monkeypatch.setattr(torch.optim.Adam, "step", lambda self, closure=None: None)
+
+
+@pytest.fixture
+def learning_record(request):
+    """``record(**figures)``: appends the figures a learning test asserts on to ``--learning-log``, if given."""
+    path = request.config.getoption("learning_log")
+
+    def record(**figures) -> None:
+        if path:
+            line = json.dumps({"test": request.node.nodeid, **figures}, default=float)
+            with open(path, "a") as f:  # one short append per run: safe across pytest-xdist workers
+                f.write(line + "\n")
+                f.flush()
+                os.fsync(f.fileno())
+
+    return record
 
 
 TRIVIAL_TASK = [  # the paper's reward; no obstacles, the target 4 m ahead, 2 m/s desired speed, 5 s episodes
@@ -26,6 +88,14 @@ TRIVIAL_TASK = [  # the paper's reward; no obstacles, the target 4 m ahead, 2 m/
 
 class TrivialTask:
     overrides = TRIVIAL_TASK
+    # PPO's updates for the task (PPO and MAD-PPO): four epochs of four minibatches per rollout (the tiny preset's
+    # 2 x 2 arrived too late for some seeds) and the cpu preset's log-std floor.
+    ppo: ClassVar[list[str]] = ["agent.epochs=4", "agent.minibatches=4", "agent.min_log_std=-2.0"]
+
+    @staticmethod
+    def seeded(seed: int) -> list[str]:
+        """Overrides that seed a trainer and its training scenes (the held-out scenes keep seed 999)."""
+        return [f"seed={seed}", f"env.seed={seed}"]
 
     @staticmethod
     def before_and_after(trainer, episodes: int = 16) -> tuple[dict, dict]:

@@ -11,20 +11,28 @@ import torch
 
 class MetricLogger:
     """``log(step, {name: value})`` appends ``{"step": step, name: value, ...}`` to ``run_dir/metrics.jsonl``
-    (flushed per record, so a killed run keeps everything logged so far) and writes TensorBoard scalars."""
+    (flushed per record, so a killed run keeps everything logged so far) and writes TensorBoard scalars.
+    ``close()`` ends a training call; a later ``log`` opens the files again and appends (training continued)."""
 
     def __init__(self, run_dir: str | Path, tensorboard: bool = True):
         self.run_dir = Path(run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.path = self.run_dir / "metrics.jsonl"
-        self._file = self.path.open("a")
+        self.tensorboard = tensorboard
+        self._file = None
         self._writer = None
-        if tensorboard:
+        self._open()
+
+    def _open(self) -> None:
+        self._file = self.path.open("a")
+        if self.tensorboard:
             from torch.utils.tensorboard import SummaryWriter
 
             self._writer = SummaryWriter(str(self.run_dir / "tensorboard"))
 
     def log(self, step: int, metrics: dict[str, float | torch.Tensor]) -> dict[str, float]:
+        if self._file is None:
+            self._open()
         record = {name: _scalar(value) for name, value in metrics.items()}
         self._file.write(json.dumps({"step": int(step), **record}) + "\n")
         self._file.flush()
@@ -35,9 +43,11 @@ class MetricLogger:
         return record
 
     def close(self) -> None:
-        self._file.close()
+        if self._file is not None:
+            self._file.close()
         if self._writer is not None:
             self._writer.close()
+        self._file = self._writer = None
 
 
 def _scalar(value: float | torch.Tensor) -> float:

@@ -80,27 +80,56 @@ def test_online_mad_needs_grid_maps():
 MAD_ALONGSIDE = ["env.n_envs=32", "mad.replay_ratio=0.1", "mad.prefill=4096"]
 
 
-def test_mad_shac_learns_to_reach_a_near_target(tmp_path, trivial_task):
+@pytest.mark.learning
+def test_mad_shac_learns_to_reach_a_near_target(tmp_path, trivial_task, learning_seed, learning_record):
     """SHAC's trivial-task test with the actor on MAD's features trained online: from hovering until the time-out
     to reaching the target (16 of 16 held-out episodes when measured) after 65 k env steps, ~40 s on one core."""
-    overrides = [*trivial_task.overrides, *MAD_ALONGSIDE, "env_steps=65536", "agent.horizon=32", "agent.actor_lr=3e-4"]
+    overrides = [
+        *trivial_task.overrides,
+        *trivial_task.seeded(learning_seed),
+        *MAD_ALONGSIDE,
+        "env_steps=131072",
+        "agent.horizon=32",
+        "agent.actor_lr=3e-4",
+    ]
     trainer = MADSHACTrainer(load_config(MADSHACTrainConfig, "mad-shac/tiny", overrides), tmp_path / "run")
     before, after = trivial_task.before_and_after(trainer)
+    learning_record(before=before, after=after)
     assert trainer.mad.updates > 0
     assert before["success_rate"] == 0.0
     assert after["success_rate"] >= 0.5, after
     assert after["reward_per_step"] > before["reward_per_step"] + 0.05, (before, after)
 
 
-def test_mad_ppo_learns_to_approach_a_near_target(tmp_path, trivial_task):
-    """PPO's trivial-task test with the actor on MAD's features trained online (half the replay ratio of MAD-SHAC's,
-    a higher learning rate): from hovering until the time-out to approaching the target, which raises the reward per
-    step (measured after 262 k env steps, ~2 min on one core: 0.347 -> 0.417, no episode within 0.5 m at the end; on
-    another machine 6 of 16 reached it after 131 k)."""
-    overrides = [*trivial_task.overrides, *MAD_ALONGSIDE, "mad.replay_ratio=0.05", "env_steps=262144"]
-    cfg = load_config(MADPPOTrainConfig, "mad-ppo/tiny", [*overrides, "agent.lr=2e-3", "agent.entropy=0.01"])
-    trainer = MADPPOTrainer(cfg, tmp_path / "run")
+@pytest.mark.learning
+def test_mad_ppo_learns_to_approach_a_near_target_on_a_frozen_mad(
+    tmp_path, trivial_task, learning_seed, learning_record
+):
+    """The paper's transfer setting: a tiny task-agnostic MAD trained on ``wander`` flights of the trivial task
+    (2,000 env steps), then PPO's trivial-task recipe with the actor on that MAD's frozen features: from hovering
+    until the time-out to reaching the target in most held-out episodes. (With MAD trained alongside, the actor's
+    input drifts as MAD learns and PPO's outcome varied from seed to seed: 0.75 / 0 / 0.38 of 16 after 262 k env
+    steps; online MAD's learning is asserted with SHAC above.)"""
+    seeded = trivial_task.seeded(learning_seed)
+    wm_overrides = [*trivial_task.overrides, *seeded, "model.task_agnostic=true"]
+    world_model = WorldModelTrainer(load_config(WorldModelTrainConfig, "wm/tiny", wm_overrides), tmp_path / "wm")
+    world_model.train(progress=False)
+    overrides = [
+        *trivial_task.overrides,
+        *seeded,
+        f"mad.checkpoint={tmp_path / 'wm' / CHECKPOINT}",
+        "env.grid_maps=false",  # frozen: no reconstruction targets needed
+        "env.n_envs=32",
+        "env_steps=196608",
+        *trivial_task.ppo,
+        "agent.lr=1e-3",
+        "agent.entropy=0.01",
+    ]
+    trainer = MADPPOTrainer(load_config(MADPPOTrainConfig, "mad-ppo/tiny", overrides), tmp_path / "run")
     before, after = trivial_task.before_and_after(trainer)
-    assert trainer.mad.updates > 0
+    learning_record(before=before, after=after)
+    assert not trainer.mad.trainable
     assert before["success_rate"] == 0.0
-    assert after["reward_per_step"] > before["reward_per_step"] + 0.05, (before, after)
+    assert after["final_distance"] < 0.4 * before["final_distance"], (before, after)
+    assert after["reward_per_step"] > before["reward_per_step"] + 0.03, (before, after)
+    assert after["collision_rate"] + after["out_of_arena_rate"] <= 0.125, after

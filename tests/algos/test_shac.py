@@ -98,13 +98,16 @@ def test_train_resume_and_eval(tmp_path):
     assert evaluate_policy(env_cfg, policy, episodes=2)["episodes"] == 2
 
 
-def test_shac_learns_to_reach_a_near_target(tmp_path, trivial_task):
+@pytest.mark.learning
+def test_shac_learns_to_reach_a_near_target(tmp_path, trivial_task, learning_seed, learning_record):
     """The trivial task through the simulator's gradients: from hovering until the time-out to reaching the target
-    in most held-out episodes (16 of 16 when measured) after 65 k env steps, about 30 s on one core."""
+    in most held-out episodes after 65 k env steps, about 20 s on one core. Sweep (seeds 0-7): 16 of 16 arrived for
+    seeds 0-6, 15 of 16 for seed 7 (asserted >= 8); reward per step 0.347 -> 0.468-0.498 (asserted > 0.397)."""
     overrides = ["env.n_envs=32", "env_steps=65536", "agent.horizon=32", "agent.actor_lr=3e-4"]
     before, after = trivial_task.before_and_after(
-        SHACTrainer(_config(*trivial_task.overrides, *overrides), tmp_path / "run")
+        SHACTrainer(_config(*trivial_task.overrides, *trivial_task.seeded(learning_seed), *overrides), tmp_path / "run")
     )
+    learning_record(before=before, after=after)
     assert before["success_rate"] == 0.0
     assert after["success_rate"] >= 0.5, after
     assert after["reward_per_step"] > before["reward_per_step"] + 0.05, (before, after)

@@ -124,15 +124,18 @@ def test_cli_train_eval_and_picture(tmp_path, capsys):
     assert main(["eval-wm", str(tmp_path / "missing.pt")]) == 2
 
 
-def test_tiny_model_learns_the_maps(tmp_path):
+@pytest.mark.learning
+def test_tiny_model_learns_the_maps(tmp_path, learning_seed, learning_record):
     """A short training on collected data: occupancy F1 (inside visible voxels) and visibility IoU beat the
     trivial baselines (all-free occupancy, best constant map) and the untrained model by a clear margin (measured
     occupancy F1 0.16 -> 0.36 on a machine where it was closest to the margin)."""
-    cfg = load_config(WorldModelTrainConfig, "wm/tiny")
+    overrides = [f"seed={learning_seed}", f"env.seed={learning_seed}", "model.occupancy_positive_weight=3"]
+    cfg = load_config(WorldModelTrainConfig, "wm/tiny", overrides)
     trainer = WorldModelTrainer(cfg, tmp_path / "run")
     before = score_world_model(trainer.model, trainer.eval_batch)["posterior"]
     trainer.train(progress=False)
     after = score_world_model(trainer.model, trainer.eval_batch)["posterior"]
+    learning_record(before=before, after=after)
     assert after["occupancy_f1"] > after["baseline/all_free_occupancy_f1"] + 0.2
     assert after["occupancy_f1"] > before["occupancy_f1"] + 0.15
     assert after["visibility_iou"] > after["baseline/constant_visibility_iou"] + 0.1
