@@ -251,16 +251,17 @@ DYNAMICS_RECIPE = [  # the trivial-task Dreamer recipe (docs/agents.md)
 )
 @pytest.mark.learning
 def test_dreamer_learns_to_fly_to_a_near_target(tmp_path, trivial_task, algo, weights, learning_seed, learning_record):
-    """End to end in two to three minutes on one core: collect, train the world model online, train the actor in
-    imagination only (the dynamics gradient), act on the posterior. The untrained actor hovers 4.5 m from the
-    target; after 1,175 updates the mean-action policy ends its held-out episodes nearer it. Runs of exactly this
-    test (final distance / reward per step; hover 4.48 m / 0.347): DreamerV3 (depth, x1000) seed 0 0.50 / 0.53, and
-    in a probe loop seeds 0-2 0.51 / 0.53, 0.55 / 0.55, 1.51 / 0.45; with REINFORCE (seed 0) it never arrived in 925
-    updates. MAD-Dreamer with the cpu preset's loss weights (maps x0.01, sensory x1000) seeds 0-3 0.85 / 0.48,
-    1.71 / 0.30, 5.94 / 0.26, 2.23 / 0.39 (at maps x1, sensory x3000 seeds 0-2 2.47 / 0.34, 1.58 / 0.45, 5.78 /
-    0.30): the tiny MAD-Dreamer learns for about one seed in two, so the test pins seed 0 (docs/agents.md).
-    Arrival is not asserted: the reward barely separates 0.5 m from 0.7 m, and the policy swings across the success
-    radius from one evaluation to the next."""
+    """End to end in about four minutes on one core: collect, train the world model online, train the actor in
+    imagination only (the dynamics gradient), act on the posterior. The untrained actor hovers 4.48 m from the
+    target; after 1,675 updates (12,000 env steps) the mean-action policy flies toward it without crashing. Sweep
+    (seeds 0-7, final distance in m, asserted < 2.91; no crash for any seed, asserted <= 2 of 16): DreamerV3
+    0.50 / 1.05 / 1.51 / 0.98 / 0.67 / 2.52 / 0.96 / 2.50, MAD-Dreamer (the cpu preset's loss weights: maps x0.01,
+    sensory x1000) 2.74 / 1.74 / 1.47 / 1.66 / 2.21 / 5.19 / 0.79 / 1.60: seed 5 fails (it circles away; 0.272
+    reward per step), so the MAD-Dreamer case still holds for 7 seeds in 8 only. Neither arrival nor a reward gain
+    is asserted: the
+    policies swing around the target from one checkpoint to the next (DreamerV3 seed 5 circles 2.5 m from it at
+    0.333 reward per step, below hovering's 0.347), and at 8,000 env steps seeds of both ended farther than hovering
+    (docs/agents.md)."""
     overrides = [*trivial_task.overrides, *DYNAMICS_RECIPE, *weights, *trivial_task.seeded(learning_seed)]
     cfg = load_config(DreamerTrainConfig, f"{algo}/tiny", overrides)
     before, after = trivial_task.before_and_after(DreamerTrainer(cfg, tmp_path / "run"))

@@ -127,8 +127,10 @@ def test_cli_train_eval_and_picture(tmp_path, capsys):
 @pytest.mark.learning
 def test_tiny_model_learns_the_maps(tmp_path, learning_seed, learning_record):
     """A short training on collected data: occupancy F1 (inside visible voxels) and visibility IoU beat the
-    trivial baselines (all-free occupancy, best constant map) and the untrained model by a clear margin (measured
-    occupancy F1 0.16 -> 0.36 on a machine where it was closest to the margin)."""
+    trivial baselines (all-free occupancy, best constant map) and the untrained model by a clear margin. Occupied
+    voxels weigh x3 in the loss: at x1 the tiny model fell back to all-free for 5 of 7 seeds (F1 0.00-0.10).
+    Sweep (seeds 0-3 at x3): occupancy F1 0.13-0.21 -> 0.39-0.44 (asserted > before + 0.15 and > 0.2), visibility
+    IoU 0.35-0.37 -> 0.77-0.80 (asserted > 0.69 and > before + 0.1)."""
     overrides = [f"seed={learning_seed}", f"env.seed={learning_seed}", "model.occupancy_positive_weight=3"]
     cfg = load_config(WorldModelTrainConfig, "wm/tiny", overrides)
     trainer = WorldModelTrainer(cfg, tmp_path / "run")
