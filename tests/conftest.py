@@ -32,6 +32,7 @@ def pytest_addoption(parser):
 
 def pytest_configure(config):
     config.addinivalue_line("markers", "learning: trains an agent or a model and asserts that it improved")
+    config.addinivalue_line("markers", "heavy: takes tens of seconds; scheduled right after the learning tests")
 
 
 def _seeds(text: str) -> list[int]:
@@ -51,9 +52,9 @@ def pytest_generate_tests(metafunc):
 
 
 def pytest_collection_modifyitems(config, items):
-    """Learning tests first: they take minutes, so under pytest-xdist they start at once and the short tests fill
-    the other workers around them."""
-    items.sort(key=lambda item: item.get_closest_marker("learning") is None)
+    """Learning tests first, then heavy ones: they take minutes or tens of seconds, so under pytest-xdist they start
+    early and the short tests fill the workers around them instead of one long test finishing alone."""
+    items.sort(key=lambda item: (item.get_closest_marker("learning") is None, item.get_closest_marker("heavy") is None))
 
 
 @pytest.fixture(autouse=True)

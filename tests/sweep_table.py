@@ -10,7 +10,12 @@ from pathlib import Path
 
 FIGURES = {  # (key in the record, format) of the figures each kind of learning test asserts on
     "agent": [("success_rate", "{:.2f}"), ("final_distance", "{:.2f}"), ("reward_per_step", "{:.3f}")],
-    "maps": [("occupancy_f1", "{:.3f}"), ("visibility_iou", "{:.3f}"), ("velocity_error", "{:.3f}")],
+    "maps": [
+        ("occupancy_f1", "{:.3f}"),
+        ("occupancy_average_precision", "{:.3f}"),
+        ("visibility_iou", "{:.3f}"),
+        ("velocity_error", "{:.3f}"),
+    ],
 }
 
 
@@ -20,7 +25,8 @@ def describe(record: dict) -> str:
         returns = f"{record['first_return']:.1f} -> {record['last_return']:.1f}"
         return f"alignment {before:.2f} -> {after:.2f}, return {returns}"
     kind = "maps" if "occupancy_f1" in after else "agent"
-    return ", ".join(f"{k} {fmt.format(before[k])} -> {fmt.format(after[k])}" for k, fmt in FIGURES[kind])
+    figures = [(k, fmt) for k, fmt in FIGURES[kind] if k in before and k in after]  # older logs lack newer keys
+    return ", ".join(f"{k} {fmt.format(before[k])} -> {fmt.format(after[k])}" for k, fmt in figures)
 
 
 def main(paths: list[str]) -> None:

@@ -23,7 +23,7 @@ from mad.config import ConfigError, check_choice, check_range
 from mad.envs.navigation import NavigationEnv
 from mad.envs.policies import POLICIES, Policy, make_policy
 from mad.models.rssm import index
-from mad.models.world_model import WorldModel
+from mad.models.world_model import OBSERVE_KEYS, WorldModel
 from mad.utils.checkpoint import load_checkpoint
 
 
@@ -103,7 +103,7 @@ class DreamerTrainer(WorldModelTrainer):
         if self.updates <= self.cfg.pretrain_updates:
             return metrics
         agent = self.cfg.agent
-        windows = self.replay.sample(agent.starts, agent.context, self.generator)
+        windows = self.replay.sample(agent.starts, agent.context, self.generator, keys=OBSERVE_KEYS)
         with torch.no_grad():
             posterior, _ = self.model.observe(windows)
         try:

@@ -20,6 +20,7 @@ maps: 1,152 depth + 1,000 maps + 54 vectors and flags).
 
 from __future__ import annotations
 
+from collections.abc import Collection
 from dataclasses import dataclass
 
 import torch
@@ -93,11 +94,17 @@ class Replay:
         self.count[envs] += 1
 
     def sample(
-        self, batch: int, length: int, generator: torch.Generator | None = None, terminal_fraction: float = 0.0
+        self,
+        batch: int,
+        length: int,
+        generator: torch.Generator | None = None,
+        terminal_fraction: float = 0.0,
+        keys: Collection[str] | None = None,
     ) -> dict[str, Tensor]:
         """``batch`` windows of ``length`` consecutive entries [batch, length, ...] (maps unpacked to bool); the
         first ``round(terminal_fraction * batch)`` of them end at a stored termination while there is one (the
-        window starts at the env's oldest entry if the termination is closer to it than ``length``)."""
+        window starts at the env's oldest entry if the termination is closer to it than ``length``). ``keys``:
+        gather only these (e.g. no maps for a model that only filters the observations); the draw is the same."""
         filled = self.count.clamp(max=self.length)
         starts = (filled - length + 1).clamp_min(0)  # valid window starts per env
         if length > self.length or int(starts.sum()) == 0:
@@ -113,7 +120,7 @@ class Replay:
                 chosen = torch.randint(env.numel(), (n_terminal,), generator=generator).to(self.device)
                 pick[:n_terminal] = env[chosen]
                 offset[:n_terminal] = (age[chosen] - length + 1).clamp_min(0)
-        out = self._gather(pick, offset, length)
+        out = self._gather(pick, offset, length, keys)
         out["is_first"][:, 0] = True  # the model starts each window from its initial state
         return out
 
@@ -155,15 +162,22 @@ class Replay:
         envs = torch.arange(self.n_envs, device=self.device)
         return self._gather(envs, torch.zeros_like(envs), length)
 
-    def _gather(self, pick: Tensor, offset: Tensor, length: int) -> dict[str, Tensor]:
+    def _gather(
+        self, pick: Tensor, offset: Tensor, length: int, keys: Collection[str] | None = None
+    ) -> dict[str, Tensor]:
         filled = self.count.clamp(max=self.length)
         oldest = (self.position[pick] - filled[pick]) % self.length
         index = ((oldest + offset)[:, None] + torch.arange(length, device=self.device)) % self.length  # [B, L]
-        out = {key: value[pick[:, None], index] for key, value in self.data.items()}
+        wanted = self.data.keys() if keys is None else {"is_first", *keys}
+        unknown = set(wanted) - self.data.keys()
+        if unknown:
+            raise KeyError(f"replay keys {sorted(unknown)} not stored; stored: {sorted(self.data)}")
+        out = {key: self.data[key][pick[:, None], index] for key in wanted}
         batch = pick.numel()
-        for key in ("occupancy", "visibility"):
+        for key in {"occupancy", "visibility"} & out.keys():
             out[key] = unpack(out[key].flatten(0, 1), self.n_voxels).view(batch, length, self.n_voxels)
-        out["depth"] = out["depth"].float()
+        if "depth" in out:
+            out["depth"] = out["depth"].float()
         return out
 
     def state_dict(self) -> dict[str, Tensor]:

@@ -7,7 +7,9 @@ accumulates over the episode) holds. It reports, for the posterior (scored on th
 entries into their episode) and for open-loop prior rollouts of ``k = 1 .. horizon`` steps from the posterior of
 such a step (the recorded actions; starts every ``stride`` steps where the episode lasts the horizon):
 
-- occupancy inside visible voxels (threshold 0.5): precision, recall, F1, IoU (micro-averaged);
+- occupancy inside visible voxels (threshold 0.5): precision, recall, F1, IoU (micro-averaged), and the
+  threshold-free average precision of the occupancy logits (the area under the precision-recall curve; a
+  model whose logits sit near the threshold flips F1 from one update to the next, not its ranking);
 - visibility: accuracy and IoU;
 - velocity error norm (m/s) and up-vector cosine similarity of the sensory decoder;
 - depth mean absolute error (m) where a depth decoder exists;
@@ -47,11 +49,26 @@ def map_scores(occupancy: Tensor, visibility: Tensor, true_occupancy: Tensor, tr
     }
 
 
+def average_precision(score: Tensor, target: Tensor, mask: Tensor) -> float:
+    """Average precision of ranking the elements of ``score`` where ``mask`` by decreasing score against the bool
+    ``target`` (all the same shape): the mean, over the positives, of the precision among the elements ranked at
+    or above each (ties ranked in index order); 0.0 without a positive."""
+    order = torch.argsort(score[mask], descending=True, stable=True)
+    hits = target[mask][order].double()
+    if hits.sum() == 0:
+        return 0.0
+    precision = hits.cumsum(0) / torch.arange(1, hits.numel() + 1, dtype=torch.float64, device=hits.device)
+    return float((precision * hits).sum() / hits.sum())
+
+
 def _decoded_scores(model: WorldModel, out: dict[str, Tensor], truth: dict[str, Tensor]) -> dict:
     """Scores of the heads' predictions ``out`` (:meth:`WorldModel.decode`) against ``truth`` ([N, ...])."""
     scores = {}
     if "occupancy" in out:
         scores.update(map_scores(out["occupancy"] > 0, out["visibility"] > 0, truth["occupancy"], truth["visibility"]))
+        scores["occupancy_average_precision"] = average_precision(
+            out["occupancy"], truth["occupancy"], truth["visibility"]
+        )
     if "sensory" in out:
         sensory = torch.zeros_like(truth["proprioception"])
         sensory[..., model.sensory_dims] = out["sensory"]
@@ -64,9 +81,10 @@ def _decoded_scores(model: WorldModel, out: dict[str, Tensor], truth: dict[str, 
 
 
 def _baselines(truth: dict[str, Tensor], last: dict[str, Tensor]) -> dict:
-    """Trivial predictors of the true maps ``truth`` [N, V]: all free; the best constant maps (each voxel set where
-    it is set in most of the scored frames: fitted on the truth itself, so optimistic); the maps ``last`` [N, V]
-    (the last observed frame of each scored step)."""
+    """Trivial predictors of the true maps ``truth`` [N, V]: all free (and the occupied fraction of the visible
+    voxels: the average precision an uninformative ranking gets on average); the best constant maps (each voxel
+    set where it is set in most of the scored frames: fitted on the truth itself, so optimistic); the maps
+    ``last`` [N, V] (the last observed frame of each scored step)."""
     occupancy, visibility = truth["occupancy"], truth["visibility"]
     free = map_scores(torch.zeros_like(occupancy), visibility, occupancy, visibility)
     seen = visibility.float()
@@ -77,6 +95,7 @@ def _baselines(truth: dict[str, Tensor], last: dict[str, Tensor]) -> dict:
     )
     previous = map_scores(last["occupancy"], last["visibility"], occupancy, visibility)
     return {
+        "occupied_fraction": (occupancy & visibility).sum().item() / max(1, visibility.sum().item()),
         "all_free_occupancy_f1": free["occupancy_f1"],
         "constant_occupancy_f1": constant["occupancy_f1"],
         "constant_visibility_iou": constant["visibility_iou"],

@@ -46,6 +46,7 @@ VELOCITY = slice(3, 6)
 UP = slice(6, 9)
 HEADS = ("occupancy", "visibility", "depth", "sensory", "reward", "continuation")
 OPEN_LOOP_HEADS = ("sensory", "reward", "continuation")
+OBSERVE_KEYS = ("depth", "proprioception", "action", "is_first")  # the batch keys WorldModel.observe reads
 
 
 @dataclass

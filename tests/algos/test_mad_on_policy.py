@@ -108,12 +108,12 @@ def test_mad_ppo_learns_to_approach_a_near_target_on_a_frozen_mad(
     tmp_path, trivial_task, learning_seed, learning_record
 ):
     """The paper's transfer setting: a tiny task-agnostic MAD trained on ``wander`` flights of the trivial task
-    (2,000 env steps), then PPO's trivial-task recipe with the actor on that MAD's frozen features: from hovering
-    until the time-out to approaching the target. Sweep (seeds 0-7): final distance 0.96 / 0.49 / 0.52 / 1.31 /
-    1.13 / 0.50 / 0.52 / 0.87 m (asserted < 1.79), reward per step 0.347 -> 0.414-0.523 (asserted > 0.377), no
-    crash, arrivals 1-16 of 16. (With MAD trained alongside, the actor's input drifts as MAD learns and PPO's outcome
-    varied from seed to seed: 12 / 0 / 6 of 16 after 262 k env steps; online MAD's learning is asserted with SHAC
-    above.)"""
+    (2,000 env steps), then PPO's trivial-task recipe (131 k env steps) with the actor on that MAD's frozen
+    features: from hovering until the time-out to approaching the target. Sweep (seeds 0-7): final distance 0.74 /
+    0.50 / 0.49 / 0.54 / 0.76 / 1.35 / 0.82 / 0.56 m (asserted < 1.79), reward per step 0.347 -> 0.454-0.551
+    (asserted > 0.377), no crash, arrivals 0-16 of 16 (at 197 k env steps: 0.49-1.31 m). (With MAD trained
+    alongside, the actor's input drifts as MAD learns and PPO's outcome varied from seed to seed: 12 / 0 / 6 of 16
+    after 262 k env steps; online MAD's learning is asserted with SHAC above.)"""
     seeded = trivial_task.seeded(learning_seed)
     wm_overrides = [*trivial_task.overrides, *seeded, "model.task_agnostic=true"]
     world_model = WorldModelTrainer(load_config(WorldModelTrainConfig, "wm/tiny", wm_overrides), tmp_path / "wm")
@@ -124,7 +124,7 @@ def test_mad_ppo_learns_to_approach_a_near_target_on_a_frozen_mad(
         f"mad.checkpoint={tmp_path / 'wm' / CHECKPOINT}",
         "env.grid_maps=false",  # frozen: no reconstruction targets needed
         "env.n_envs=32",
-        "env_steps=196608",
+        "env_steps=131072",
         *trivial_task.ppo,
         "agent.lr=1e-3",
         "agent.entropy=0.01",

@@ -119,12 +119,12 @@ def test_cli_train_ppo(tmp_path, capsys):
 
 @pytest.mark.learning
 def test_ppo_learns_to_reach_a_near_target(tmp_path, trivial_task, learning_seed, learning_record):
-    """A trivial task in about a minute: the untrained policy hovers until the time-out; after 197 k env steps
-    (384 updates of four epochs x four minibatches) the mean-action policy reaches the target in most held-out
-    episodes and earns more reward per step. Sweep (seeds 0-7): 16 of 16 arrived for every seed (asserted >= 8);
-    reward per step 0.347 -> 0.458-0.512 (asserted > 0.447). With two epochs of two minibatches (the tiny preset)
-    seed 0 ended 1.16 m short on one machine and arrived on another."""
-    overrides = ["env.n_envs=32", "env_steps=196608", "agent.lr=0.001", "agent.entropy=0.01", *trivial_task.ppo]
+    """A trivial task in about a minute: the untrained policy hovers until the time-out; after 98 k env steps
+    (192 updates of four epochs x four minibatches) the mean-action policy reaches the target in most held-out
+    episodes and earns more reward per step. Sweep (seeds 0-7): 14-16 of 16 arrived (asserted >= 8); reward per
+    step 0.347 -> 0.470-0.553 (asserted > 0.447). The same at 197 k env steps: 16 of 16 for every seed. With two
+    epochs of two minibatches (the tiny preset) seed 0 ended 1.16 m short on one machine and arrived on another."""
+    overrides = ["env.n_envs=32", "env_steps=98304", "agent.lr=0.001", "agent.entropy=0.01", *trivial_task.ppo]
     cfg = _config(*trivial_task.overrides, *trivial_task.seeded(learning_seed), *overrides)
     before, after = trivial_task.before_and_after(PPOTrainer(cfg, tmp_path / "run"))
     learning_record(before=before, after=after)

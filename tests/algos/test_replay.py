@@ -62,6 +62,20 @@ def test_windows_are_consecutive_and_flag_every_episode_start(seed, length, step
     assert torch.allclose(batch["depth"][..., 0, 0], (env * 1000 + step).float() / 1024, atol=1e-2)
 
 
+def test_sampling_some_keys_draws_the_same_windows():
+    """``keys`` gathers a subset (plus ``is_first``) of exactly the windows a full sample draws with the same
+    generator; an unknown key is refused by name."""
+    replay = _replay()
+    for step in range(40):
+        replay.add(_entry(3, step, torch.full((3,), step == 0)))
+    full = replay.sample(8, 5, torch.Generator().manual_seed(3), terminal_fraction=0.5)
+    some = replay.sample(8, 5, torch.Generator().manual_seed(3), terminal_fraction=0.5, keys=("depth", "action"))
+    assert some.keys() == {"depth", "action", "is_first"}
+    assert all(torch.equal(some[key], full[key]) for key in some)
+    with pytest.raises(KeyError, match="grids"):
+        replay.sample(8, 5, keys=("grids",))
+
+
 def test_partial_adds_and_windows_inside_episodes():
     replay = _replay(capacity=30, n_envs=3)
     replay.add(_entry(3, 0, torch.ones(3, dtype=torch.bool)))

@@ -188,6 +188,7 @@ def test_manifest_describes_the_interface(exported):
     }
 
 
+@pytest.mark.heavy
 def test_export_and_fly_from_the_command_line(exported, tmp_path, capsys):
     """``mad export`` of a MAD-PPO agent, then ``mad fly`` and ``mad eval`` of it on the same scenes agree (an
     untrained agent hovers until the time-out in both)."""

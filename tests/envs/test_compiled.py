@@ -2,6 +2,7 @@
 
 from dataclasses import replace
 
+import pytest
 import torch
 
 from mad.envs.navigation import NavigationConfig, NavigationEnv
@@ -15,6 +16,7 @@ def _steer(obs):
     return action
 
 
+@pytest.mark.heavy  # compiles the camera kernels from scratch: ~100 s on one core
 def test_compiled_env_matches_eager():
     cfg = NavigationConfig(n_envs=6, seed=3, episode_time=1.5, scene=SceneConfig(kind="cluttered"))
     eager, compiled = NavigationEnv(cfg), NavigationEnv(replace(cfg, compile=True))

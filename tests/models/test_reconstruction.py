@@ -6,7 +6,13 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from mad.models.reconstruction import episode_windows, map_scores, rollout_starts, steps_into_episode
+from mad.models.reconstruction import (
+    average_precision,
+    episode_windows,
+    map_scores,
+    rollout_starts,
+    steps_into_episode,
+)
 
 
 def _brute_since(is_first):
@@ -57,3 +63,29 @@ def test_map_scores_known_answers():
     assert scores["visibility_iou"] == 1.0 and scores["visibility_accuracy"] == 1.0
     perfect = map_scores(truth_occupancy, visible, truth_occupancy, visible)
     assert perfect["occupancy_f1"] == 1.0
+
+
+def test_average_precision_known_answers():
+    score = torch.tensor([0.9, 0.8, 0.7, 0.6, 5.0])
+    target = torch.tensor([True, False, True, False, True])
+    mask = torch.tensor([True, True, True, True, False])  # the masked-out top score does not count
+    assert abs(average_precision(score, target, mask) - (1 / 1 + 2 / 3) / 2) < 1e-12
+    assert average_precision(-score, target, mask) == (1 / 2 + 2 / 4) / 2  # reversed ranking
+    assert average_precision(score, ~mask & target, mask) == 0.0  # no positive inside the mask
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.integers(0, 10_000), st.integers(1, 40))
+def test_average_precision_matches_brute_force(seed, n):
+    """Against the definition: for each positive, the fraction of positives among the elements ranked at or
+    above it; a ranking that puts every positive first scores 1."""
+    g = torch.Generator().manual_seed(seed)
+    score = torch.randn(n, generator=g)
+    target, mask = torch.rand(n, generator=g) < 0.4, torch.rand(n, generator=g) < 0.8
+    kept = [(float(score[i]), bool(target[i])) for i in range(n) if mask[i]]
+    ranked = sorted(kept, key=lambda pair: -pair[0])
+    precisions = [sum(t for _, t in ranked[: k + 1]) / (k + 1) for k, (_, t) in enumerate(ranked) if t]
+    expected = sum(precisions) / len(precisions) if precisions else 0.0
+    assert abs(average_precision(score, target, mask) - expected) < 1e-9
+    if target[mask].any():
+        assert average_precision(target.double() + 0.01 * score, target, mask) == 1.0
