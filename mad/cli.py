@@ -305,7 +305,7 @@ def _score(policy, env_cfg, args: argparse.Namespace, source: dict) -> int:
     import dataclasses
     from pathlib import Path
 
-    from mad.eval.agent_eval import evaluate_policy
+    from mad.envs.evaluation import evaluate_policy
 
     scores = evaluate_policy(env_cfg, policy, args.episodes)
     summary = {**source, "scene": env_cfg.scene.kind, "seed": args.seed, **scores}

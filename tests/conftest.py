@@ -31,7 +31,9 @@ def pytest_addoption(parser):
 
 
 def pytest_configure(config):
-    config.addinivalue_line("markers", "learning: trains an agent or a model and asserts that it improved")
+    config.addinivalue_line(
+        "markers", "learning(minutes=1): trains an agent or a model and asserts that it improved (~minutes on a core)"
+    )
     config.addinivalue_line("markers", "heavy: takes tens of seconds; scheduled right after the learning tests")
 
 
@@ -52,9 +54,16 @@ def pytest_generate_tests(metafunc):
 
 
 def pytest_collection_modifyitems(config, items):
-    """Learning tests first, then heavy ones: they take minutes or tens of seconds, so under pytest-xdist they start
-    early and the short tests fill the workers around them instead of one long test finishing alone."""
-    items.sort(key=lambda item: (item.get_closest_marker("learning") is None, item.get_closest_marker("heavy") is None))
+    """Longest first: learning tests (by their ``minutes`` hint, default 1), then heavy ones, then the rest. Under
+    ``--dist load --maxschedchunk 1`` each worker takes the next test when it is free, so the long tests start
+    early on different workers and the short ones fill in around them (``worksteal`` hands each worker a
+    contiguous half of the list up front: every learning test landed on one worker)."""
+
+    def key(item):
+        learning, heavy = item.get_closest_marker("learning"), item.get_closest_marker("heavy")
+        return (learning is None, -(learning.kwargs.get("minutes", 1) if learning else 0), heavy is None)
+
+    items.sort(key=key)
 
 
 @pytest.fixture(autouse=True)
@@ -99,22 +108,23 @@ class TrivialTask:
         return [f"seed={seed}", f"env.seed={seed}"]
 
     @staticmethod
-    def before_and_after(trainer, episodes: int = 16) -> tuple[dict, dict]:
+    def before_and_after(trainer, episodes: int = 16, checkpoint: str = "checkpoint.pt") -> tuple[dict, dict]:
         """Scores of the trainer's agent on held-out episodes (scene seed 999, mean actions, loaded from its
-        checkpoint as ``mad eval`` does) before and after ``trainer.train()``."""
+        checkpoint as ``mad eval`` does) before and after ``trainer.train()``; after training the agent of
+        ``checkpoint`` (e.g. ``best.pt``, selected on validation flights) is scored."""
         from mad.algos.checkpoints import load_agent
         from mad.algos.run import CHECKPOINT
-        from mad.eval.agent_eval import evaluate_policy
+        from mad.envs.evaluation import evaluate_policy
 
-        def score() -> dict:
-            policy, cfg = load_agent(trainer.run_dir / CHECKPOINT)
+        def score(name: str) -> dict:
+            policy, cfg = load_agent(trainer.run_dir / name)
             env = dataclasses.replace(cfg.env, seed=999, grid_maps=False, differentiable=False)
             return evaluate_policy(env, policy, episodes=episodes)
 
         trainer.save()
-        before = score()
+        before = score(CHECKPOINT)
         trainer.train(progress=False)
-        return before, score()
+        return before, score(checkpoint)
 
 
 @pytest.fixture

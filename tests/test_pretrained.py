@@ -8,7 +8,7 @@ from pathlib import Path
 import torch
 
 from mad.algos.checkpoints import load_agent, load_world_model
-from mad.eval.agent_eval import evaluate_policy
+from mad.envs.evaluation import evaluate_policy
 
 PRETRAINED = Path(__file__).resolve().parents[1] / "pretrained" / "mad-dreamer-cpu.pt"
 

@@ -18,6 +18,7 @@ from torch import Tensor
 from mad.algos.collect import hover_action, normalise_action
 from mad.algos.dreamer import ActorCritic, ActorCriticConfig
 from mad.algos.latent_policy import LatentPolicy
+from mad.algos.validation import ValidationConfig, Validator
 from mad.algos.world_model_trainer import WorldModelTrainConfig, WorldModelTrainer
 from mad.config import ConfigError, check_choice, check_range
 from mad.envs.navigation import NavigationEnv
@@ -33,6 +34,7 @@ class DreamerTrainConfig(WorldModelTrainConfig):
     behaviour: str = "actor"  # "actor" (on-policy Dreamer) or a scripted policy of mad.envs.policies
     prefill_behaviour: str = "actor"  # collects the first ``prefill`` env steps ("random": DreamerV3's uniform fill)
     pretrain_updates: int = 0  # world-model-only updates at the end of the prefill, before the actor-critic learns
+    validation: ValidationConfig = field(default_factory=ValidationConfig)  # flights that select best.pt
 
     BEHAVIOURS: ClassVar[tuple[str, ...]] = ("actor", *POLICIES)
 
@@ -56,6 +58,26 @@ class DreamerTrainer(WorldModelTrainer):
     def build_agent(self) -> None:
         features, actions = self.model.rssm.feature_size, self.spaces.actions
         self.agent = ActorCritic(self.cfg.agent, features, actions, hover_action(self.env)).to(self.env.device)
+        self.validator = Validator(self.cfg.validation, self.cfg.env, self.run_dir)
+
+    def validate(self, final: bool) -> dict[str, float]:
+        """Validation flights of the mean-action policy on the posterior (what ``mad eval`` flies) once the prefill
+        is stored, every ``validation.every`` env steps and at the end; the best agent goes to ``best.pt``."""
+        validator = self.validator
+        due = validator.due(self.env_steps) or (final and validator.enabled and validator.last_at < self.env_steps)
+        if not due or self.env_steps < self.cfg.prefill:
+            return {}
+
+        def policy(env: NavigationEnv) -> Policy:
+            return dreamer_policy(self.model, self.agent, env, deterministic=True)
+
+        self.model.eval()
+        self.agent.eval()
+        try:
+            return validator.validate(self.env_steps, policy, self.payload)
+        finally:
+            self.model.train()
+            self.agent.train()
 
     def parameter_counts(self) -> dict[str, int]:
         counts = {f"world_model/{k}": v for k, v in super().parameter_counts().items()}
@@ -84,13 +106,20 @@ class DreamerTrainer(WorldModelTrainer):
         return policy
 
     def payload(self) -> dict:
-        return {**super().payload(), "agent": self.agent.state_dict(), "agent_optimizer": self.agent.optimizer_state()}
+        return {
+            **super().payload(),
+            "agent": self.agent.state_dict(),
+            "agent_optimizer": self.agent.optimizer_state(),
+            "validation": self.validator.state_dict(),
+        }
 
     def _load(self, path: Path) -> None:
         super()._load(path)
         payload = load_checkpoint(path, self.env.device)
         self.agent.load_state_dict(payload["agent"])
         self.agent.load_optimizer_state(payload["agent_optimizer"])
+        if "validation" in payload:  # checkpoints from before validation flights have none
+            self.validator.load_state_dict(payload["validation"])
 
     def updates_due(self) -> int:
         """The replay-ratio schedule, plus ``pretrain_updates`` in one burst once the prefill is stored (DreamerV1's

@@ -241,6 +241,11 @@ class WorldModelTrainer:
             flat.update({f"eval/action_response/gain_{axis}": row["gain"] for axis, row in response.items()})
         return flat
 
+    def validate(self, final: bool) -> dict[str, float]:
+        """Hook for agents: validation flights when due, or at the end of ``train()`` (``final``); the metrics
+        to log, or {} (:mod:`mad.algos.validation`)."""
+        return {}
+
     def train(self, progress: bool | None = None) -> dict[str, float]:
         """Run until ``env_steps`` (or the time limit); returns the last evaluation."""
         cfg = self.cfg
@@ -269,10 +274,16 @@ class WorldModelTrainer:
                     evaluation = self.logger.log(self.env_steps, self.evaluate())
                     last_eval_at = self.env_steps
                     bar.write(_summary(self.env_steps, evaluation))
+                validation = self.validate(final=False)
+                if validation:
+                    self.logger.log(self.env_steps, validation)
                 if clock.checkpoint_due():
                     self.train_seconds = clock.train_seconds()
                     self.save()
             evaluation = self.logger.log(self.env_steps, self.evaluate())
+            validation = self.validate(final=True)
+            if validation:
+                self.logger.log(self.env_steps, validation)
             self.train_seconds = clock.train_seconds()
             self.save()
         finally:

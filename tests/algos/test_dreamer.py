@@ -17,10 +17,11 @@ from mad.algos.collect import hover_action
 from mad.algos.dreamer import Actor, ActorCritic, ActorCriticConfig, ReturnNormaliser, lambda_returns
 from mad.algos.dreamer_trainer import DreamerTrainConfig, DreamerTrainer
 from mad.algos.run import CHECKPOINT
+from mad.algos.validation import BEST
 from mad.cli import main
 from mad.config import ConfigError, load_config
+from mad.envs.evaluation import evaluate_policy
 from mad.envs.navigation import REWARD_TERMS
-from mad.eval.agent_eval import evaluate_policy
 from mad.models.rssm import State
 from mad.models.world_model import WorldModel, WorldModelConfig
 from mad.utils.checkpoint import load_checkpoint
@@ -235,8 +236,10 @@ DYNAMICS_RECIPE = [  # the trivial-task Dreamer recipe (docs/agents.md)
     "batch_size=16",
     "sequence_length=16",
     "replay_ratio=32",
-    "env_steps=12000",
+    "env_steps=8000",
     "eval_every=100000",
+    "validation.every=500",
+    "validation.episodes=16",
     "tensorboard=false",
 ]
 
@@ -249,22 +252,21 @@ DYNAMICS_RECIPE = [  # the trivial-task Dreamer recipe (docs/agents.md)
     ],
     ids=["dreamer", "mad-dreamer"],
 )
-@pytest.mark.learning
+@pytest.mark.learning(minutes=4)
 def test_dreamer_learns_to_fly_to_a_near_target(tmp_path, trivial_task, algo, weights, learning_seed, learning_record):
-    """End to end in about four minutes on one core: collect, train the world model online, train the actor in
+    """End to end in about three minutes on one core: collect, train the world model online, train the actor in
     imagination only (the dynamics gradient), act on the posterior. The untrained actor hovers 4.48 m from the
-    target; after 1,675 updates (12,000 env steps) the mean-action policy flies toward it without crashing. Sweep
+    target; after 1,175 updates (8,000 env steps) the agent that did best on validation flights (``best.pt``,
+    every 500 env steps, scenes never trained on) flies toward it on the held-out scenes without crashing. Sweep
     (seeds 0-7, final distance in m, asserted < 2.91; no crash for any seed, asserted <= 2 of 16): DreamerV3
-    0.50 / 1.05 / 1.51 / 0.98 / 0.67 / 2.52 / 0.96 / 2.50, MAD-Dreamer (the cpu preset's loss weights: maps x0.01,
-    sensory x1000) 2.74 / 1.74 / 1.47 / 1.66 / 2.21 / 5.19 / 0.79 / 1.60: seed 5 fails (it circles away; 0.272
-    reward per step), so the MAD-Dreamer case still holds for 7 seeds in 8 only. Neither arrival nor a reward gain
-    is asserted: the
-    policies swing around the target from one checkpoint to the next (DreamerV3 seed 5 circles 2.5 m from it at
-    0.333 reward per step, below hovering's 0.347), and at 8,000 env steps seeds of both ended farther than hovering
-    (docs/agents.md)."""
+    0.53 / 0.81 / 0.48 / 0.49 / 2.71 / 0.49 / 1.51 / 1.49 (arrivals 13 / 9 / 15 / 16 / 0 / 15 / 3 / 0 of 16),
+    MAD-Dreamer (the cpu preset's loss weights: maps x0.01, sensory x1000) 0.96 / 0.68 / 0.49 / 0.50 / 0.84 /
+    0.50 / 0.49 / 0.62 (arrivals 8 / 13 / 16 / 11 / 2 / 14 / 16 / 15). The last checkpoint instead, even after
+    12,000 env steps, ended MAD-Dreamer seed 5 at 5.19 m and DreamerV3 seed 5 at 2.52 m, circling: the policies
+    swing around the target from one checkpoint to the next (docs/agents.md)."""
     overrides = [*trivial_task.overrides, *DYNAMICS_RECIPE, *weights, *trivial_task.seeded(learning_seed)]
     cfg = load_config(DreamerTrainConfig, f"{algo}/tiny", overrides)
-    before, after = trivial_task.before_and_after(DreamerTrainer(cfg, tmp_path / "run"))
+    before, after = trivial_task.before_and_after(DreamerTrainer(cfg, tmp_path / "run"), checkpoint=BEST)
     learning_record(before=before, after=after)
     assert before["success_rate"] == 0.0 and before["final_distance"] > 4.0, before
     assert after["final_distance"] < 0.65 * before["final_distance"], (before, after)

@@ -13,7 +13,7 @@ from mad.algos.mad_on_policy import MADPPOTrainConfig, MADPPOTrainer, MADSHACTra
 from mad.algos.run import CHECKPOINT
 from mad.algos.world_model_trainer import WorldModelTrainConfig, WorldModelTrainer
 from mad.config import ConfigError, load_config
-from mad.eval.agent_eval import evaluate_policy
+from mad.envs.evaluation import evaluate_policy
 
 CASES = {
     "mad-ppo": (MADPPOTrainConfig, MADPPOTrainer),
@@ -80,7 +80,7 @@ def test_online_mad_needs_grid_maps():
 MAD_ALONGSIDE = ["env.n_envs=32", "mad.replay_ratio=0.1", "mad.prefill=4096"]
 
 
-@pytest.mark.learning
+@pytest.mark.learning(minutes=2)
 def test_mad_shac_learns_to_approach_a_near_target(tmp_path, trivial_task, learning_seed, learning_record):
     """SHAC's trivial-task test with the actor on MAD's features trained online: from hovering until the time-out
     (4.48 m from the target) to approaching it, ~80 s on one core. Sweep (seeds 0-7, 131 k env steps): final
@@ -103,7 +103,7 @@ def test_mad_shac_learns_to_approach_a_near_target(tmp_path, trivial_task, learn
     assert after["collision_rate"] + after["out_of_arena_rate"] <= 0.125, after
 
 
-@pytest.mark.learning
+@pytest.mark.learning(minutes=2)
 def test_mad_ppo_learns_to_approach_a_near_target_on_a_frozen_mad(
     tmp_path, trivial_task, learning_seed, learning_record
 ):

@@ -13,8 +13,8 @@ from mad.algos.ppo_trainer import PPOTrainConfig, PPOTrainer
 from mad.algos.run import CHECKPOINT
 from mad.cli import main
 from mad.config import ConfigError, load_config
+from mad.envs.evaluation import evaluate_policy
 from mad.envs.navigation import REWARD_TERMS
-from mad.eval.agent_eval import evaluate_policy
 from mad.utils.checkpoint import load_checkpoint
 
 

@@ -14,8 +14,8 @@ from mad.algos.run import CHECKPOINT
 from mad.algos.shac import shac_actor_loss, td_lambda_targets
 from mad.algos.shac_trainer import SHACTrainConfig, SHACTrainer
 from mad.config import ConfigError, load_config
+from mad.envs.evaluation import evaluate_policy
 from mad.envs.navigation import NavigationConfig, NavigationEnv
-from mad.eval.agent_eval import evaluate_policy
 from mad.sim.scene import SceneConfig
 from mad.utils.checkpoint import load_checkpoint
 

@@ -1,4 +1,5 @@
-"""Scoring a policy on navigation episodes (``mad eval``): success, collision, time-out rates, speeds, paths.
+"""Scoring a policy on navigation episodes: success, collision, time-out rates, speeds, paths (``mad eval``, and
+the validation flights of a training run, which is why it sits below the algorithms).
 
 Every env flies exactly one episode (``n_envs = episodes``): counting the first ``N`` episodes to end would
 over-sample the short ones (early collisions). Envs whose episode has ended keep stepping until all are done,

@@ -1,0 +1,83 @@
+"""Validation flights during training, and the best checkpoint they select.
+
+Agents trained for a short budget swing from one checkpoint to the next (the tiny Dreamers circle the target at
+one evaluation and arrive at the next, docs/agents.md), so the last checkpoint is a lottery. Every
+``validation.every`` env steps the trainer flies ``validation.episodes`` episodes with mean actions on validation
+scenes (seed ``env.seed + VALIDATION_SEED_OFFSET``: neither the training scenes nor ``mad eval``'s held-out seed
+999 for the seeds in use) and keeps the best agent so far in ``best.pt``, ranked by success rate, then reward per
+step. ``mad eval RUN/best.pt`` scores it like any checkpoint; selecting on validation scenes and scoring on
+held-out ones keeps the test honest.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+from mad.config import check_range
+from mad.envs.evaluation import evaluate_policy
+from mad.envs.navigation import NavigationConfig, NavigationEnv
+from mad.envs.policies import Policy
+from mad.utils.checkpoint import save_checkpoint
+
+BEST = "best.pt"
+VALIDATION_SEED_OFFSET = 10_007
+
+
+@dataclass
+class ValidationConfig:
+    every: int = 0  # env steps between validation flights (0: none, and no best.pt)
+    episodes: int = 16  # one per env
+
+    def __post_init__(self) -> None:
+        check_range("validation.every", self.every, 0, 1e12)
+        check_range("validation.episodes", self.episodes, 1, 1 << 16)
+
+
+def rank(scores: dict[str, float]) -> tuple[float, float]:
+    """What "better" means for validation scores: more successes, then more reward per step."""
+    return scores["success_rate"], scores["reward_per_step"]
+
+
+class Validator:
+    """Schedules the validation flights of one run and writes ``best.pt`` (atomically) when an agent beats the
+    best so far. Its state (the best rank, the last validation) travels in the run's checkpoint."""
+
+    def __init__(self, cfg: ValidationConfig, env_cfg: NavigationConfig, run_dir: str | Path):
+        self.cfg, self.run_dir = cfg, Path(run_dir)
+        self.env_cfg = dataclasses.replace(
+            env_cfg, seed=env_cfg.seed + VALIDATION_SEED_OFFSET, grid_maps=False, differentiable=False
+        )
+        self.best: tuple[float, float] | None = None
+        self.last_at = 0  # env steps of the last validation
+
+    @property
+    def enabled(self) -> bool:
+        return self.cfg.every > 0
+
+    def due(self, env_steps: int) -> bool:
+        return self.enabled and env_steps - self.last_at >= self.cfg.every
+
+    def validate(
+        self, env_steps: int, policy: Callable[[NavigationEnv], Policy], payload: Callable[[], dict]
+    ) -> dict[str, float]:
+        """Fly the validation episodes with ``policy`` (a factory ``env -> policy``, as ``mad eval`` takes); if
+        they rank above the best so far, ``payload()`` is written to ``best.pt``. Returns the metrics to log. The
+        caller's RNG streams are untouched (:func:`evaluate_policy` seeds its own)."""
+        scores = evaluate_policy(self.env_cfg, policy, self.cfg.episodes)
+        self.last_at = env_steps
+        improved = self.best is None or rank(scores) > self.best
+        if improved:
+            self.best = rank(scores)
+            save_checkpoint(self.run_dir / BEST, {**payload(), "validation_scores": scores})
+        keys = ("success_rate", "collision_rate", "reward_per_step", "final_distance")
+        return {**{f"validation/{k}": scores[k] for k in keys}, "validation/improved": float(improved)}
+
+    def state_dict(self) -> dict:
+        return {"best": self.best, "last_at": self.last_at}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.best = None if state["best"] is None else tuple(state["best"])
+        self.last_at = int(state["last_at"])

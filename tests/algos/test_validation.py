@@ -1,0 +1,102 @@
+"""Validation flights: the schedule, best.pt only on an improvement, the validation scenes, resume, and the
+Dreamer trainer's best checkpoint flying through ``mad eval``'s loader."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import pytest
+import torch
+
+from mad.algos.checkpoints import load_agent
+from mad.algos.dreamer_trainer import DreamerTrainConfig, DreamerTrainer
+from mad.algos.run import CHECKPOINT
+from mad.algos.validation import BEST, VALIDATION_SEED_OFFSET, ValidationConfig, Validator, rank
+from mad.config import ConfigError, load_config
+from mad.envs.evaluation import evaluate_policy
+from mad.envs.navigation import NavigationConfig
+from mad.envs.policies import make_policy
+from mad.sim.scene import SceneConfig
+from mad.utils.checkpoint import load_checkpoint
+
+ENV = NavigationConfig(n_envs=4, seed=3, episode_time=2.0, render_depth=False, scene=SceneConfig(n_obstacles=0))
+
+
+def _toward_target(env):
+    """Accelerates toward the target velocity: in a scene without obstacles it earns more than hovering."""
+
+    def act(obs):
+        proprioception = obs["proprioception"]
+        action = 2.0 * (proprioception[:, 0:3] - proprioception[:, 3:6])
+        action[:, 2] += 9.81
+        return action
+
+    return act
+
+
+def test_schedule_and_best_only_on_improvement(tmp_path):
+    validator = Validator(ValidationConfig(every=100, episodes=4), ENV, tmp_path)
+    assert not ValidationConfig().every and not Validator(ValidationConfig(), ENV, tmp_path).due(10**9)
+    assert validator.env_cfg.seed == ENV.seed + VALIDATION_SEED_OFFSET and not validator.env_cfg.grid_maps
+    assert not validator.due(99) and validator.due(100)
+    hover = validator.validate(100, lambda env: make_policy("hover", env), lambda: {"kind": "test", "agent": 1})
+    assert hover["validation/improved"] == 1.0 and not validator.due(150) and validator.due(200)
+    assert load_checkpoint(tmp_path / BEST)["agent"] == 1
+    again = validator.validate(200, lambda env: make_policy("hover", env), lambda: {"kind": "test", "agent": 2})
+    assert again["validation/improved"] == 0.0 and load_checkpoint(tmp_path / BEST)["agent"] == 1  # a tie: kept
+    better = validator.validate(300, _toward_target, lambda: {"kind": "test", "agent": 3})
+    expected = evaluate_policy(validator.env_cfg, _toward_target, 4)
+    assert rank(expected) > rank(evaluate_policy(validator.env_cfg, lambda env: make_policy("hover", env), 4))
+    assert better["validation/improved"] == 1.0 and better["validation/reward_per_step"] == expected["reward_per_step"]
+    saved = load_checkpoint(tmp_path / BEST)
+    assert saved["agent"] == 3
+    assert {k: v for k, v in saved["validation_scores"].items() if v == v} == {
+        k: v for k, v in expected.items() if v == v
+    }
+    restored = Validator(ValidationConfig(every=100, episodes=4), ENV, tmp_path)
+    restored.load_state_dict(validator.state_dict())
+    assert restored.best == rank(expected) and restored.last_at == 300
+
+
+def test_validation_leaves_the_callers_random_streams_alone(tmp_path):
+    validator = Validator(ValidationConfig(every=1, episodes=2), ENV, tmp_path)
+    torch.manual_seed(0)
+    validator.validate(1, lambda env: make_policy("random", env, seed=None), lambda: {"kind": "test"})
+    after = torch.rand(3)
+    torch.manual_seed(0)
+    assert torch.equal(after, torch.rand(3))
+
+
+@pytest.mark.parametrize("field, value", [("every", -1), ("episodes", 0)])
+def test_bad_validation_config_names_the_field(field, value):
+    with pytest.raises(ConfigError, match=f"validation.{field}"):
+        ValidationConfig(**{field: value})
+
+
+def test_dreamer_writes_a_best_checkpoint_that_flies_and_resumes_the_schedule(tmp_path):
+    """Validation every 160 env steps of a tiny run: ``best.pt`` holds the best validated agent with its scores,
+    loads through ``mad eval``'s loader and flies; the metrics log the flights; a resumed run keeps the best rank
+    and the schedule."""
+    overrides = [
+        "env_steps=320",
+        "eval_every=100000",
+        "replay_ratio=4",
+        "validation.every=160",
+        "validation.episodes=2",
+    ]
+    cfg = load_config(DreamerTrainConfig, "dreamer/tiny", overrides)
+    run = tmp_path / "run"
+    trainer = DreamerTrainer(cfg, run)
+    trainer.train(progress=False)
+    records = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    flights = [r for r in records if "validation/success_rate" in r]
+    assert len(flights) >= 2  # at 160 (the prefill is 200 in the tiny preset: so at 200 or later) and at the end
+    best = load_checkpoint(run / BEST)
+    assert best["kind"] == "dreamer" and rank(best["validation_scores"]) == trainer.validator.best
+    policy, loaded = load_agent(run / BEST)
+    env = dataclasses.replace(loaded.env, seed=999, grid_maps=False, differentiable=False)
+    assert evaluate_policy(env, policy, episodes=2)["episodes"] == 2
+    resumed = DreamerTrainer(dataclasses.replace(cfg, env_steps=480), run, resume=True)
+    assert resumed.validator.state_dict() == trainer.validator.state_dict()
+    assert load_checkpoint(run / CHECKPOINT)["validation"] == trainer.validator.state_dict()
