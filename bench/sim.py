@@ -16,7 +16,11 @@ import json
 import statistics
 import time
 
+# isort: off
+import mad  # noqa: F401  (before torch: sets the OpenMP spin count, see mad/__init__.py)
 import torch
+
+# isort: on
 
 from mad.envs.navigation import NavigationConfig, NavigationEnv, navigation_reward, outside_arena
 from mad.sim import dynamics

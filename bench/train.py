@@ -18,7 +18,11 @@ import statistics
 import tempfile
 from pathlib import Path
 
+# isort: off
+import mad  # noqa: F401  (before torch: sets the OpenMP spin count, see mad/__init__.py)
 import torch
+
+# isort: on
 
 from mad.algos.registry import ALGORITHMS
 from mad.config import load_config

@@ -17,7 +17,11 @@ import json
 import statistics
 import time
 
+# isort: off
+import mad  # noqa: F401  (before torch: sets the OpenMP spin count, see mad/__init__.py)
 import torch
+
+# isort: on
 from torch.utils.flop_counter import FlopCounterMode
 
 from mad.algos.world_model_trainer import WorldModelTrainConfig

@@ -29,6 +29,7 @@ POLICIES = (
     "hover",
     "straight",
     "wander",
+    "explore",
 )  # mirrors mad.envs.policies.POLICIES (kept here for a torch-free --help)
 SUCCESS_RULES = ("arrival", "hold")  # mirrors mad.envs.navigation.SUCCESS_RULES
 

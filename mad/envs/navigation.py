@@ -34,10 +34,12 @@ from mad.sim.camera import Camera, CameraConfig
 from mad.sim.dynamics import DynamicsConfig, DynamicsParams, QuadState
 from mad.sim.frames import body_rotation, local_to_world, world_to_local, yaw_rotation
 from mad.sim.geometry import safe_norm
-from mad.sim.gridmap import Grid, GridConfig, occupancy, update_visibility
+from mad.sim.gridmap import Grid, GridConfig, occupancy
 from mad.sim.scene import Scene, SceneConfig, generate_scene
+from mad.sim.visibility_history import make_history
 
 PROPRIOCEPTION_DIM = 9
+PRIVILEGED_HEIGHT = 13  # index of the height above the ground in the privileged state
 SUCCESS_RULES = ("arrival", "hold")
 REWARD_TERMS = ("survival", "collision", "velocity", "position", "height", "approach", "avoid", "jerk", "exit")
 
@@ -246,6 +248,7 @@ class NavigationEnv:
         self.camera = Camera(cfg.camera, self.device, compile=cfg.compile) if cfg.render_depth else None
         self.profile: dict[str, float] | None = None  # set to {} to accumulate seconds per phase
         self.grid = Grid(cfg.grid, self.device, compile=cfg.compile) if cfg.grid_maps else None
+        self.visibility = make_history(self.grid, self.n_envs) if self.grid is not None else None
         compiled = torch.compile if cfg.compile else (lambda fn: fn)
         self._transition = compiled(transition)
         self._state_observation = compiled(state_observation)
@@ -298,8 +301,11 @@ class NavigationEnv:
         """Reset every env (new scenes) and return the first observation."""
         with self._grad_context():
             spec = self._draw_episodes(self.n_envs)
-            self._install(torch.arange(self.n_envs, device=self.device), spec, self._start_state(spec))
-            self.obs = self._observe(self.state, self.scene, self.mount, self.max_speed, self.state, None)
+            everyone = torch.arange(self.n_envs, device=self.device)
+            self._install(everyone, spec, self._start_state(spec))
+            if self.visibility is not None:
+                self.visibility.reset(everyone)
+            self.obs = self._observe(self.state, self.scene, self.mount, self.max_speed)
         return self.obs
 
     def step(self, action: Tensor):
@@ -387,7 +393,7 @@ class NavigationEnv:
         done_ids = (terminated | truncated).nonzero()[:, 0]
         info: dict = {"reward_terms": terms, "final_state": state, "success": success, "collision": collided}
         if done_ids.numel() == 0:
-            obs = self._observe(state, self.scene, self.mount, self.max_speed, previous, self.obs.get("visibility"))
+            obs = self._observe(state, self.scene, self.mount, self.max_speed)
             info["final_observation"] = obs
         else:
             info["episode"] = self._episode_record(done_ids, success, collided, time_out, outside)
@@ -395,16 +401,12 @@ class NavigationEnv:
             spec = self._draw_episodes(done_ids.numel())
             fresh = self._start_state(spec)
             # One observation pass over the pre-reset batch and the new episodes' first states together.
-            history = self.obs.get("visibility")
-            if history is not None:  # new episodes start with nothing seen
-                history = torch.cat([history, history.new_zeros(done_ids.numel(), history.shape[1])])
             both = self._observe(
                 tensors.cat(state, fresh),
                 tensors.cat(self.scene, spec.scene),
                 torch.cat([self.mount, spec.mount]),
                 torch.cat([self.max_speed, spec.max_speed]),
-                tensors.cat(previous, fresh),
-                history,
+                done_ids,
             )
             info["final_observation"] = {key: value[:n] for key, value in both.items()}
             obs = {key: value[:n].clone() for key, value in both.items()}
@@ -487,16 +489,11 @@ class NavigationEnv:
             buffer[ids] = 0
 
     def _observe(
-        self,
-        state: QuadState,
-        scene: Scene,
-        mount: Tensor,
-        max_speed: Tensor,
-        previous: QuadState,
-        visibility: Tensor | None,
+        self, state: QuadState, scene: Scene, mount: Tensor, max_speed: Tensor, fresh_ids: Tensor | None = None
     ) -> dict[str, Tensor]:
-        """Observation of ``state``; ``previous`` and ``visibility`` (the last VGM, None = nothing seen yet) are
-        the pose and map that the visibility history is carried from."""
+        """Observation of ``state``: one row per env, then (when ``fresh_ids`` is given) one row per new episode
+        starting in the envs ``fresh_ids``. The visibility history takes the envs' frames, then restarts for the
+        new episodes with their first frames."""
         with self._phase("observation"):
             proprio, privileged = self._state_observation(state, scene, max_speed, self.cfg.privileged_obstacles)
         obs = {"proprioception": proprio, "privileged": privileged}
@@ -509,23 +506,16 @@ class NavigationEnv:
         if self.grid is not None:
             with self._phase("grids"):
                 position, frame = state.position.detach(), yaw_rotation(state.heading.detach())
-                if visibility is None:
-                    visibility = torch.zeros(
-                        position.shape[0], self.grid.n_voxels, dtype=torch.bool, device=self.device
-                    )
                 obs["occupancy"] = occupancy(self.grid, scene, position, frame)
-                obs["visibility"] = update_visibility(
-                    self.grid,
-                    visibility,
-                    previous.position.detach(),
-                    yaw_rotation(previous.heading.detach()),
-                    obs["depth"],
-                    self.camera,
-                    origin,
-                    rotation,
-                    position,
-                    frame,
-                )
+                frames = (obs["depth"], self.camera, origin, rotation, position, frame)
+                if fresh_ids is None:
+                    obs["visibility"] = self.visibility.update(*frames)
+                else:
+                    n = self.n_envs
+                    ending = self.visibility.update(*(x[:n] if torch.is_tensor(x) else x for x in frames))
+                    self.visibility.reset(fresh_ids)
+                    starting = self.visibility.update(*(x[n:] if torch.is_tensor(x) else x for x in frames), fresh_ids)
+                    obs["visibility"] = torch.cat([ending, starting])
         return obs
 
 

@@ -51,6 +51,7 @@ from mad.sim.scene import Scene
 _TILE = 4  # occupancy culling tiles: 4 x 4 columns
 _CHUNK = 9  # compiled visibility: walk steps per fused kernel
 BACKENDS = ("auto", "torch", "numba")
+HISTORIES = ("exact", "anchors")  # see mad.sim.visibility_history
 
 
 @dataclass
@@ -61,10 +62,16 @@ class GridConfig:
     voxel_size: float = 0.4  # cube side (m)
     free_on_no_return: bool = True  # pixels with no return mark free space up to the range limit
     backend: str = "auto"  # visibility kernels: "torch", "numba" (CPU) or "auto" (numba on CPU, torch elsewhere)
+    history: str = "exact"  # visibility history: "exact" (seen segments) or "anchors" (the paper's per-step carry)
+    history_cells: int = 3  # exact history: window cells per voxel side
+    history_extent: float = 25.6  # exact history: window side in x and y (m, whole cells); 64 cells high
 
     def __post_init__(self) -> None:
         check_range("grid.voxel_size", self.voxel_size, 1e-3, 100.0)
         check_choice("grid.backend", self.backend, BACKENDS)
+        check_choice("grid.history", self.history, HISTORIES)
+        if not isinstance(self.history_cells, int) or not 1 <= self.history_cells <= 16:
+            raise ConfigError(f"grid.history_cells must be an integer in [1, 16], got {self.history_cells!r}")
         if not isinstance(self.free_on_no_return, bool):
             raise ConfigError(f"grid.free_on_no_return must be true or false, got {self.free_on_no_return!r}")
         for name in ("x_range", "y_range", "z_range"):
@@ -76,6 +83,22 @@ class GridConfig:
                     f"grid.{name}={tuple(extent)!r}: the extent {extent[1] - extent[0]:g} m must be a positive "
                     f"integer multiple of grid.voxel_size={self.voxel_size:g}"
                 )
+        if self.history == "exact":
+            self._check_history_window()
+
+    def _check_history_window(self) -> None:
+        """The exact history's window must hold the local grid at any yaw, with a cell to spare on each side."""
+        cell = self.voxel_size / self.history_cells
+        reach = max(math.hypot(x, y) for x in self.x_range for y in self.y_range)
+        least = 2 * reach + 3 * cell  # + 1 cell: the extent is rounded down to whole cells
+        check_range("grid.history_extent", self.history_extent, least, 1e4)
+        height = self.z_range[1] - self.z_range[0]
+        if height + 2 * cell > 64 * cell + 1e-9:
+            raise ConfigError(
+                f"grid.z_range={tuple(self.z_range)!r}: the exact history's window is 64 cells high "
+                f"({64 * cell:g} m at grid.history_cells={self.history_cells}); the grid's {height:g} m plus a cell "
+                "on each side must fit: use fewer grid.history_cells (larger cells) or grid.history=anchors"
+            )
 
     @property
     def shape(self) -> tuple[int, int, int]:
@@ -152,9 +175,12 @@ def _resolve_backend(cfg: GridConfig, device: torch.device) -> str:
 
     if device.type != "cpu":
         raise ConfigError(f"grid.backend=numba runs on CPU only, the device is {device}; use auto or torch")
-    if cfg.shape[2] > MAX_LEVELS:
+    if cfg.history == "anchors" and cfg.shape[2] > MAX_LEVELS:
         if cfg.backend == "numba":
-            raise ConfigError(f"grid.backend=numba supports at most {MAX_LEVELS} levels, the grid has {cfg.shape[2]}")
+            raise ConfigError(
+                f"grid.backend=numba with grid.history=anchors supports at most {MAX_LEVELS} levels, the grid has "
+                f"{cfg.shape[2]}"
+            )
         return "torch"
     return "numba"
 

@@ -43,65 +43,75 @@ def mark_segments(index: Tensor, total: Tensor, constants: tuple[Tensor, ...], s
     (X, Y, Z) of the grid."""
     n = index.shape[0]
     n_voxels = shape[0] * shape[1] * shape[2]
-    first_x, first_y, first_z, gap_x, gap_y, gap_z, stride_z, delta_x, delta_y = constants
-    marks = torch.zeros(n * n_voxels, dtype=torch.uint8)
+    words = torch.zeros(n, -(-n_voxels // 64), dtype=torch.int64)
+    or_segments(words, index, total, constants, shape)
+    bits = torch.arange(64, dtype=torch.int64)
+    return ((words[..., None] >> bits) & 1).bool().view(n, -1)[:, :n_voxels]
+
+
+def or_segments(words: Tensor, index: Tensor, total: Tensor, constants: tuple[Tensor, ...], shape) -> None:
+    """OR the voxels of the walks (as in :func:`mark_segments`) into the bit words ``words`` [n, ceil(V / 64)]
+    int64 in place: voxel v of env e is bit ``v % 64`` of ``words[e, v // 64]``."""
     _threads()
-    _walk(
+    _walk(*_walk_arrays(index, total, constants), *shape, words.numpy())
+
+
+def _walk_arrays(index: Tensor, total: Tensor, constants: tuple[Tensor, ...]) -> list[np.ndarray]:
+    first_x, first_y, first_z, gap_x, gap_y, gap_z, stride_z, delta_x, delta_y = constants
+    return [
         *(_array(t) for t in (index, total, first_x, first_y, first_z, gap_x, gap_y, gap_z)),
         *(_array(t) for t in (delta_x + stride_z, delta_y + stride_z, stride_z)),
-        *shape,
-        marks.numpy(),
-    )
-    return marks.view(torch.bool).view(n, n_voxels)
+    ]
 
 
 @numba.njit(parallel=True, cache=True, nogil=True, boundscheck=False)
-def _walk(index, total, first_x, first_y, first_z, gap_x, gap_y, gap_z, step_x, step_y, step_z, nx, ny, nz, marks):
-    """The traversal loop of ``gridmap._walk_chunk``, per ray: ``total`` steps after the first voxel, each moving
-    one voxel along the axis whose next plane crossing ``first_a + k_a * gap_a`` comes first (ties x, y, z).
+def _walk(index, total, first_x, first_y, first_z, gap_x, gap_y, gap_z, step_x, step_y, step_z, nx, ny, nz, words):
+    """:func:`_walk_env` for every env (one ``prange`` task each)."""
+    for env in prange(index.shape[0]):
+        _walk_env(env, index, total, first_x, first_y, first_z, gap_x, gap_y, gap_z, step_x, step_y, step_z,
+                  nx, ny, nz, words[env])  # fmt: skip
 
-    The voxel coordinates are tracked too and a walk stops where it would leave the grid: that can only happen at
-    a measure-zero tie at the segment's end (an end on a voxel edge, resolved by rounding), and it keeps every
-    store inside the env's own block of ``marks``."""
-    n, p = index.shape
+
+@numba.njit(cache=True, nogil=True, boundscheck=False, inline="always")
+def _walk_env(env, index, total, first_x, first_y, first_z, gap_x, gap_y, gap_z, step_x, step_y, step_z,
+              nx, ny, nz, row):  # fmt: skip
+    """The traversal loop of ``gridmap._walk_chunk`` for the rays of one env: ``total`` steps after the first
+    voxel, each moving one voxel along the axis whose next plane crossing ``first_a + k_a * gap_a`` comes first
+    (ties x, y, z); every voxel visited sets its bit in ``row`` (the env's bit words).
+
+    A walk stops where its index would leave the env's voxels: that can only happen at a measure-zero tie at the
+    segment's end (an end on a voxel edge, resolved by rounding), and it keeps every store inside ``row``."""
     n_voxels = nx * ny * nz
     zero, one = first_x.dtype.type(0), first_x.dtype.type(1)  # counters in the rays' dtype, like the torch walk
-    for env in prange(n):
-        for ray in range(p):
-            count = int(total[env, ray])
-            if count < 0:
-                continue
-            voxel = int(index[env, ray])
-            local = voxel - env * n_voxels
-            if local < 0 or local >= n_voxels:
-                continue
-            ix, iy, iz = local // (ny * nz), (local // nz) % ny, local % nz
-            marks[voxel] = 1
-            f_x, f_y, f_z = first_x[env, ray], first_y[env, ray], first_z[env, ray]
-            g_x, g_y, g_z = gap_x[env, ray], gap_y[env, ray], gap_z[env, ray]
-            s_x, s_y, s_z = int(step_x[env, ray]), int(step_y[env, ray]), int(step_z[env, ray])
-            d_x, d_y, d_z = (1 if s_x > 0 else -1), (1 if s_y > 0 else -1), (1 if s_z > 0 else -1)
-            k_x, k_y, k_z = zero, zero, zero  # crossings so far
-            t_x, t_y, t_z = f_x, f_y, f_z
-            for _ in range(count):
-                if t_x <= t_y and t_x <= t_z:
-                    k_x += one
-                    ix += d_x
-                    voxel += s_x
-                    t_x = f_x + k_x * g_x
-                elif t_y <= t_z:
-                    k_y += one
-                    iy += d_y
-                    voxel += s_y
-                    t_y = f_y + k_y * g_y
-                else:
-                    k_z += one
-                    iz += d_z
-                    voxel += s_z
-                    t_z = f_z + k_z * g_z
-                if ix < 0 or ix >= nx or iy < 0 or iy >= ny or iz < 0 or iz >= nz:
-                    break
-                marks[voxel] = 1
+    for ray in range(index.shape[1]):
+        count = int(total[env, ray])
+        if count < 0:
+            continue
+        voxel = int(index[env, ray]) - env * n_voxels
+        if voxel < 0 or voxel >= n_voxels:
+            continue
+        row[voxel >> 6] |= np.int64(1) << (voxel & 63)
+        f_x, f_y, f_z = first_x[env, ray], first_y[env, ray], first_z[env, ray]
+        g_x, g_y, g_z = gap_x[env, ray], gap_y[env, ray], gap_z[env, ray]
+        s_x, s_y, s_z = int(step_x[env, ray]), int(step_y[env, ray]), int(step_z[env, ray])
+        k_x, k_y, k_z = zero, zero, zero  # crossings so far
+        t_x, t_y, t_z = f_x, f_y, f_z
+        for _ in range(count):
+            if t_x <= t_y and t_x <= t_z:
+                k_x += one
+                voxel += s_x
+                t_x = f_x + k_x * g_x
+            elif t_y <= t_z:
+                k_y += one
+                voxel += s_y
+                t_y = f_y + k_y * g_y
+            else:
+                k_z += one
+                voxel += s_z
+                t_z = f_z + k_z * g_z
+            if voxel < 0 or voxel >= n_voxels:
+                break
+            row[voxel >> 6] |= np.int64(1) << (voxel & 63)
 
 
 def carry_columns(
@@ -168,3 +178,68 @@ def _carry(previous, planar, offset, move, anchor_x, anchor_y, out):
                 if word:
                     for iz in range(nz):
                         out[env, ix, iy, iz] = (word >> iz) & 1
+
+
+def history_update(words: Tensor, walk: tuple, window_shape, view: tuple, span: int) -> Tensor:
+    """The exact history's update in one pass per env: OR the cells of the walks ``walk`` = (index, total,
+    constants) of ``gridmap._ray_setup_core`` over the window of shape ``window_shape`` into ``words`` [k, W, W]
+    int64 (in place), then the view [k, X, Y, Z] bool of ``view`` = (centre [k, X, Y, 2] float64 window
+    coordinates of the grid columns' centres, axes [k, 4] float64 (cos, sin, AABB bound, rotated-axes bound),
+    level masks [k, Z] int64, first candidate window column per axis [k, X, Y, 2] int64) over ``span``
+    candidates per axis, the arithmetic of ``visibility_history._view_torch``. Per env, the view reads the words
+    its walk has just brought into cache."""
+    centre, _, masks, _ = view
+    k, nx, ny, _ = centre.shape
+    out = torch.zeros(k, nx, ny, masks.shape[1], dtype=torch.uint8)
+    _threads()
+    _mark_and_view(*_walk_arrays(*walk), *window_shape, words.numpy(), *(_array(t) for t in view), span, out.numpy())
+    return out.view(torch.bool)
+
+
+@numba.njit(parallel=True, cache=True, nogil=True, boundscheck=False)
+def _mark_and_view(index, total, first_x, first_y, first_z, gap_x, gap_y, gap_z, step_x, step_y, step_z,
+                   wx, wy, wz, words, centre, axes, level_masks, start, span, out):  # fmt: skip
+    for env in prange(index.shape[0]):
+        _walk_env(env, index, total, first_x, first_y, first_z, gap_x, gap_y, gap_z, step_x, step_y, step_z,
+                  wx, wy, wz, words[env].reshape(wx * wy))  # fmt: skip
+        _view_env(words[env], centre[env], axes[env], level_masks[env], start[env], span, out[env])
+
+
+@numba.njit(cache=True, nogil=True, boundscheck=False, inline="always")
+def _view_env(words, centre, axes, level_masks, start, span, out):
+    """Per grid column of one env: OR of the level words of the window columns whose square overlaps the column's
+    rotated square (separating axes: window x, y and the grid's rotated x, y; strict), then one AND per level."""
+    nx, ny, _ = centre.shape
+    width = words.shape[0]
+    nz = level_masks.shape[0]
+    half_cell = centre.dtype.type(0.5)
+    cos, sin, bound_xy, bound_uv = axes[0], axes[1], axes[2], axes[3]
+    for ix in range(nx):
+        for iy in range(ny):
+            q_x, q_y = centre[ix, iy, 0], centre[ix, iy, 1]
+            column = np.int64(0)
+            for a in range(span):
+                i = start[ix, iy, 0] + a
+                if i < 0 or i >= width:
+                    continue
+                d_x = i + half_cell - q_x
+                if abs(d_x) >= bound_xy:
+                    continue
+                for b in range(span):
+                    j = start[ix, iy, 1] + b
+                    if j < 0 or j >= width:
+                        continue
+                    word = words[i, j]
+                    if word & ~column == 0:  # nothing new: skip the overlap tests
+                        continue
+                    d_y = j + half_cell - q_y
+                    if abs(d_y) >= bound_xy:
+                        continue
+                    if abs(cos * d_x + sin * d_y) >= bound_uv or abs(cos * d_y - sin * d_x) >= bound_uv:
+                        continue
+                    column |= word
+            if column == 0:
+                continue
+            for iz in range(nz):
+                if column & level_masks[iz]:
+                    out[ix, iy, iz] = 1

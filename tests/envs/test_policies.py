@@ -8,8 +8,9 @@ import pytest
 import torch
 
 from mad import cli
-from mad.envs.navigation import NavigationConfig, NavigationEnv
+from mad.envs.navigation import PRIVILEGED_HEIGHT, NavigationConfig, NavigationEnv
 from mad.envs.policies import POLICIES, STRAIGHT_GAIN, WANDER_STD, make_policy
+from mad.sim.scene import SceneConfig
 
 
 def _env(n=64):
@@ -56,3 +57,23 @@ def test_wander_noise_is_smooth_with_the_documented_spread():
     step_change = (noise[1:] - noise[:-1]).std().item()
     assert step_change < 0.5 * WANDER_STD  # correlated in time, not white
     assert math.isfinite(noise.abs().max().item())
+
+
+def test_explore_covers_speeds_heights_and_turns():
+    """Commands held 1-2 s: speeds across 1-8 m/s, cruise heights between 0.8 and 5 m, headings off the target
+    direction (the flights turn), in an open scene so that no collision cuts them short."""
+    env = NavigationEnv(NavigationConfig(n_envs=128, render_depth=False, scene=SceneConfig(n_obstacles=0)))
+    obs = env.reset()
+    policy = make_policy("explore", env, seed=0)
+    speeds, heights, angles = [], [], []
+    for _ in range(240):
+        obs, *_ = env.step(policy(obs))
+        p = obs["proprioception"]
+        speeds.append(p[:, 3:5].norm(dim=-1))
+        heights.append(obs["privileged"][:, PRIVILEGED_HEIGHT])
+        cos = (p[:, 0:2] * p[:, 3:5]).sum(-1) / (p[:, 0:2].norm(dim=-1) * p[:, 3:5].norm(dim=-1)).clamp_min(1e-6)
+        angles.append(torch.rad2deg(torch.acos(cos.clamp(-1, 1))))
+    speed, height, angle = (torch.stack(x[60:]) for x in (speeds, heights, angles))
+    assert speed.quantile(0.1) < 2.5 and speed.quantile(0.9) > 6.0 and speed.max() < 10.0
+    assert height.quantile(0.05) > 0.4 and height.quantile(0.95) < 5.5 and height.std() > 0.8
+    assert angle.quantile(0.75) > 25.0  # flying off the target direction, not straight at it

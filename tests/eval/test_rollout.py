@@ -18,6 +18,7 @@ from mad.sim.frames import body_rotation, quaternion_to_matrix
 from mad.sim.geometry import Boxes, Cylinders, Spheres
 from mad.sim.gridmap import Grid, current_visibility, occupancy, update_visibility
 from mad.sim.scene import Scene
+from mad.sim.visibility_history import make_history
 
 GRID_FIELDS = ("occupancy", "visibility", "initial_occupancy", "initial_visibility", "grid_shape", "grid_voxel_size")
 
@@ -199,10 +200,12 @@ def test_bad_arguments():
 
 
 # ------------------------------------------------------------------------------------------------- grid maps
-@pytest.fixture(scope="module")
-def grids():
-    """Grid maps on, random policy, 0.2 s episodes: resets after steps 5, 11, 17 (plus any collision)."""
-    cfg = config("grid_maps=true", "episode_time=0.2", "seed=5", "scene.n_obstacles=40")
+@pytest.fixture(scope="module", params=["exact", "anchors"])
+def grids(request):
+    """Grid maps on (either visibility history), random policy, 0.2 s episodes: resets after steps 5, 11, 17 (plus
+    any collision)."""
+    history = f"grid.history={request.param}"
+    cfg = config("grid_maps=true", "episode_time=0.2", "seed=5", "scene.n_obstacles=40", history)
     return cfg, collect_rollout(cfg, 20, "random")
 
 
@@ -233,8 +236,10 @@ def test_grid_fields_and_shapes(grids, resetting):
 
 def test_grid_maps_match_recompute(grids):
     """The recorded maps follow from the recorded states, depth images and scenes (docs/rollout_format.md): the
-    occupancy of step t from position[t] / local_rotation[t] in the scene of episode_index[t], the visibility from
-    depth[t] and the visibility of the previous step (or the episode's initial_visibility), carried over."""
+    occupancy of step t from position[t] / local_rotation[t] in the scene of episode_index[t]; the visibility
+    (``grid.history=exact``) from the episode's depth images and poses so far (its first frame, then every step's),
+    or (``anchors``) from depth[t] and the visibility of the previous step (or the episode's initial_visibility),
+    carried over."""
     cfg, data = grids
     steps, n = data["reward"].shape
     grid, camera = Grid(cfg.grid), Camera(cfg.camera)
@@ -243,12 +248,13 @@ def test_grid_maps_match_recompute(grids):
     def camera_pose(position, thrust, heading, rows):
         return camera.pose(position, body_rotation(thrust, heading), t(data["camera_mount_rotation"][rows]))
 
-    # first observation of every episode: nothing carried over
+    # first observation of every episode: only what its depth image sees
     rows = np.arange(data["episode_env"].shape[0])
     state = [t(data[f"initial_{key}"]) for key in ("position", "thrust", "heading", "local_rotation")]
     origin, rotation = camera_pose(*state[:3], rows)
-    expected = current_visibility(grid, t(data["initial_depth"]), camera, origin, rotation, state[0], state[3])
-    np.testing.assert_array_equal(data["initial_visibility"].reshape(-1, flat), expected.numpy())
+    if cfg.grid.history == "anchors":  # (the exact history's first views are checked by its replay below)
+        expected = current_visibility(grid, t(data["initial_depth"]), camera, origin, rotation, state[0], state[3])
+        np.testing.assert_array_equal(data["initial_visibility"].reshape(-1, flat), expected.numpy())
     expected = occupancy(grid, scene_row(data, rows), state[0], state[3])
     np.testing.assert_array_equal(data["initial_occupancy"].reshape(-1, flat), expected.numpy())
 
@@ -267,18 +273,32 @@ def test_grid_maps_match_recompute(grids):
             return t(np.where(fresh.reshape(-1, *[1] * (new.ndim - 1)), new, data[key][max(source[""], 0)]))
 
         origin, rotation = camera_pose(position, thrust, heading, rows)
-        expected = update_visibility(
-            grid,
-            previous("visibility").reshape(n, flat),
-            previous("position"),
-            previous("local_rotation"),
-            t(data["depth"][step]),
-            camera,
-            origin,
-            rotation,
-            position,
-            local,
-        )
+        if cfg.grid.history == "anchors":  # the paper's rule: the previous map carried over, OR the current frame
+            expected = update_visibility(
+                grid,
+                previous("visibility").reshape(n, flat),
+                previous("position"),
+                previous("local_rotation"),
+                t(data["depth"][step]),
+                camera,
+                origin,
+                rotation,
+                position,
+                local,
+            )
+        else:  # the exact history replayed: restarted with each episode's first frame, then every step's frame
+            if step == 0:
+                history = make_history(grid, n)
+            starting = torch.from_numpy(np.flatnonzero(fresh))
+            if starting.numel():
+                first = rows[fresh]
+                keys = ("position", "thrust", "heading", "local_rotation")
+                state = [t(data[f"initial_{key}"][first]) for key in keys]
+                history.reset(starting)
+                view = history.update(t(data["initial_depth"][first]), camera, *camera_pose(*state[:3], first),
+                                      state[0], state[3], starting)  # fmt: skip
+                np.testing.assert_array_equal(data["initial_visibility"][first].reshape(-1, flat), view.numpy())
+            expected = history.update(t(data["depth"][step]), camera, origin, rotation, position, local)
         np.testing.assert_array_equal(data["visibility"][step].reshape(n, flat), expected.numpy(), err_msg=f"{step}")
 
 

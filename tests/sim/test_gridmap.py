@@ -14,6 +14,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from grid_oracles import segment_box, voxel_centres  # tests/sim is on sys.path
 
 from mad.config import ConfigError
 from mad.sim.camera import Camera, CameraConfig
@@ -51,23 +52,6 @@ def _heading(yaw: torch.Tensor) -> torch.Tensor:
     return torch.stack([torch.cos(yaw), torch.sin(yaw)], -1)
 
 
-def _voxel_centres(cfg: GridConfig) -> torch.Tensor:
-    """[V, 3] float64 centres in the documented flat order, built with plain Python loops."""
-    x, y, z = cfg.shape
-    out = []
-    for ix in range(x):
-        for iy in range(y):
-            for iz in range(z):
-                out.append(
-                    [
-                        cfg.x_range[0] + (ix + 0.5) * cfg.voxel_size,
-                        cfg.y_range[0] + (iy + 0.5) * cfg.voxel_size,
-                        cfg.z_range[0] + (iz + 0.5) * cfg.voxel_size,
-                    ]
-                )
-    return torch.tensor(out, dtype=F64)
-
-
 def _free_positions(scene: Scene, g: torch.Generator, clearance: float = 0.3) -> torch.Tensor:
     """Random positions in free space inside the arena (below 6 m)."""
     n = scene.n_envs
@@ -91,7 +75,7 @@ def test_grid_geometry_and_index_order():
     grid = Grid(GridConfig())
     assert grid.shape == (20, 20, 10) and grid.n_voxels == 4000
     assert grid.centers.shape == (4000, 3)
-    torch.testing.assert_close(grid.centers.double(), _voxel_centres(grid.cfg), rtol=0, atol=1e-6)
+    torch.testing.assert_close(grid.centers.double(), voxel_centres(grid.cfg), rtol=0, atol=1e-6)
     # (0.1, -0.1, 0.3) lies in ix = floor(3.1 / 0.4) = 7, iy = floor(3.9 / 0.4) = 9, iz = floor(2.3 / 0.4) = 5
     index, inside = grid.voxel_of(torch.tensor([[0.1, -0.1, 0.3], [5.01, 0.0, 0.0], [-3.0, -4.0, -2.0]]))
     assert index.tolist() == [(7 * 20 + 9) * 10 + 5, -1, 0] and inside.tolist() == [True, False, True]
@@ -163,7 +147,7 @@ def test_occupancy_matches_brute_force(kind):
     yaw = (2 * torch.rand(n, generator=g) - 1) * math.pi
     rotation = yaw_rotation(_heading(yaw))
     got = occupancy(grid, scene, position, rotation)
-    centres = _voxel_centres(grid.cfg)
+    centres = voxel_centres(grid.cfg)
     world = position.double()[:, None] + torch.einsum("nij,vj->nvi", rotation.double(), centres)
     margin = _inside_margin(scene, world)
     expected = margin <= 0
@@ -193,7 +177,7 @@ def test_occupancy_tilted_boxes_and_padding():
     position = torch.zeros(n, 3)
     rotation = yaw_rotation(_heading(torch.tensor([0.0, 1.0, -2.5])))
     got = occupancy(grid, scene, position, rotation)
-    world = torch.einsum("nij,vj->nvi", rotation.double(), _voxel_centres(grid.cfg))
+    world = torch.einsum("nij,vj->nvi", rotation.double(), voxel_centres(grid.cfg))
     margin = _inside_margin(scene, world)
     tie = margin.abs() < TIE
     assert tie.sum() <= 2
@@ -215,28 +199,15 @@ def _segments(camera: Camera, depth, origin, rotation, position, local_rotation,
     return start, end, used
 
 
-def _segment_box(start, end, low, high):
-    """Whether segments start [3] -> end [R, 3] meet the closed boxes [low, high] [V, 3]: [R, V] (float64)."""
-    d = (end - start)[:, None, :]  # [R, 1, 3]
-    s = start[None, None, :]
-    flat = d.abs() < 1e-300
-    t_a = (low[None] - s) / d
-    t_b = (high[None] - s) / d
-    inside = (s >= low[None]) & (s <= high[None])
-    enter = torch.where(flat, torch.where(inside, -math.inf, math.inf), torch.minimum(t_a, t_b))
-    leave = torch.where(flat, torch.where(inside, math.inf, -math.inf), torch.maximum(t_a, t_b))
-    return enter.amax(-1).clamp_min(0.0) <= leave.amin(-1).clamp_max(1.0)
-
-
 def _exact_voxels(grid: Grid, start, end, chunk: int = 96):
     """(must [R, V], may [R, V]): the segment meets the voxel shrunk / grown by TIE."""
-    centres = _voxel_centres(grid.cfg)
+    centres = voxel_centres(grid.cfg)
     half = grid.voxel_size / 2
     must, may = [], []
     for i in range(0, end.shape[0], chunk):
         e = end[i : i + chunk]
-        must.append(_segment_box(start, e, centres - half + TIE, centres + half - TIE))
-        may.append(_segment_box(start, e, centres - half - TIE, centres + half + TIE))
+        must.append(segment_box(start, e, centres - half + TIE, centres + half - TIE))
+        may.append(segment_box(start, e, centres - half - TIE, centres + half + TIE))
     return torch.cat(must), torch.cat(may)
 
 
@@ -407,7 +378,7 @@ def test_occupancy_many_overlapping_solids():
     scene = Scene(spheres, empty_boxes, empty_cylinders, torch.tensor([-10.0]), zeros, zeros, zeros, zeros)
     rotation = torch.eye(3)[None]
     got = occupancy(grid, scene, zeros, rotation)
-    margin = _inside_margin(scene, _voxel_centres(grid.cfg)[None])
+    margin = _inside_margin(scene, voxel_centres(grid.cfg)[None])
     tie = margin.abs() < TIE
     assert tie.sum() <= 2 and got.sum() > 100
     assert torch.equal(got & ~tie, (margin <= 0) & ~tie)
@@ -483,7 +454,10 @@ def _random_mask(n, v, g, p=0.3):
 
 @pytest.mark.parametrize(
     "cfg",
-    [GridConfig(), GridConfig(x_range=(-1.2, 1.2), y_range=(-0.8, 1.2), z_range=(-2.2, 2.6), voxel_size=0.2)],
+    [
+        GridConfig(),
+        GridConfig(x_range=(-1.2, 1.2), y_range=(-0.8, 1.2), z_range=(-2.2, 2.6), voxel_size=0.2, history="anchors"),
+    ],
     ids=["default", "tall"],
 )
 @BACKENDS
@@ -625,10 +599,18 @@ def test_numba_walk_never_leaves_its_env_block():
 def test_backend_selection():
     assert Grid(GridConfig()).backend == "numba"  # auto on CPU
     assert Grid(GridConfig(backend="torch")).backend == "torch"
-    tall = GridConfig(z_range=(-8.0, 8.0), voxel_size=0.2)  # 80 levels: beyond the numba carry-over's word
+    tall = GridConfig(z_range=(-8.0, 8.0), voxel_size=0.2, history="anchors")  # 80 levels: beyond a carry word
     assert Grid(tall).backend == "torch"
     with pytest.raises(ConfigError, match="at most 62 levels"):
         Grid(dataclasses.replace(tall, backend="numba"))
+    with pytest.raises(ConfigError, match=r"grid\.z_range.*64 cells high"):
+        dataclasses.replace(tall, history="exact")
+    with pytest.raises(ConfigError, match=r"grid\.history_extent"):
+        GridConfig(history_extent=12.0)  # the default grid reaches 6.4 m from the drone: at least 13.1 m
+    with pytest.raises(ConfigError, match=r"grid\.history_cells"):
+        GridConfig(history_cells=0)
+    with pytest.raises(ConfigError, match=r"grid\.history"):
+        GridConfig(history="paper")
     with pytest.raises(ConfigError, match=r"grid\.backend"):
         GridConfig(backend="cuda")
 
