@@ -15,8 +15,9 @@ from torch import Tensor
 from mad.algos.replay import Replay
 from mad.algos.run import EpisodeStats
 from mad.envs.navigation import NavigationEnv
+from mad.sim.fusion import REFERENCE_MAPS
 
-ENTRY_KEYS = ("depth", "proprioception", "occupancy", "visibility")
+ENTRY_KEYS = ("depth", "proprioception", "occupancy", "visibility", *REFERENCE_MAPS)
 
 
 def normalise_action(env: NavigationEnv, action: Tensor) -> Tensor:

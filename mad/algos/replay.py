@@ -3,7 +3,8 @@
 An entry is one observation with what led to it (Dreamer convention): ``depth`` (float16, m), ``proprioception``
 [9], ``action`` (the previous action, normalised; zero at an episode start), ``reward`` (of the transition into
 this observation), ``continuation`` (0 after a termination), ``is_first`` and the bit-packed ``occupancy`` /
-``visibility`` maps (:func:`mad.sim.gridmap.pack`, 500 bytes each). When an episode ends the final observation is
+``visibility`` maps (:func:`mad.sim.gridmap.pack`, 500 bytes each; evaluation sets may add more maps, e.g. the
+references of :mod:`mad.sim.fusion`). When an episode ends the final observation is
 stored, then the first observation of the next one (``is_first``), so both sides of every boundary are kept.
 
 :meth:`Replay.sample` draws ``batch`` windows of ``length`` consecutive entries of one env, uniformly over all
@@ -50,8 +51,10 @@ class Replay:
         actions: int,
         n_voxels: int,
         device: torch.device | str = "cpu",
+        extra_maps: tuple[str, ...] = (),
     ):
         self.n_envs, self.n_voxels = n_envs, n_voxels
+        self.map_keys = ("occupancy", "visibility", *extra_maps)  # bool [V] maps, stored bit-packed
         self.length = capacity // n_envs  # entries per env
         if self.length < 2:
             raise ValueError(f"replay.capacity={capacity} leaves fewer than 2 entries per env for {n_envs} envs")
@@ -66,8 +69,7 @@ class Replay:
             "reward": torch.zeros(n, L, **kw),
             "continuation": torch.zeros(n, L, dtype=torch.bool, **kw),
             "is_first": torch.zeros(n, L, dtype=torch.bool, **kw),
-            "occupancy": torch.zeros(n, L, packed, dtype=torch.uint8, **kw),
-            "visibility": torch.zeros(n, L, packed, dtype=torch.uint8, **kw),
+            **{key: torch.zeros(n, L, packed, dtype=torch.uint8, **kw) for key in self.map_keys},
         }
         self.position = torch.zeros(n, dtype=torch.long, **kw)  # next write slot per env
         self.count = torch.zeros(n, dtype=torch.long, **kw)  # entries written per env (not capped)
@@ -87,7 +89,7 @@ class Replay:
             return
         slot = self.position[envs]
         for key, value in entry.items():
-            if key in ("occupancy", "visibility"):
+            if key in self.map_keys:
                 value = pack(value)
             self.data[key][envs, slot] = value.to(self.data[key].dtype)
         self.position[envs] = (slot + 1) % self.length
@@ -174,7 +176,7 @@ class Replay:
             raise KeyError(f"replay keys {sorted(unknown)} not stored; stored: {sorted(self.data)}")
         out = {key: self.data[key][pick[:, None], index] for key in wanted}
         batch = pick.numel()
-        for key in {"occupancy", "visibility"} & out.keys():
+        for key in set(self.map_keys) & out.keys():
             out[key] = unpack(out[key].flatten(0, 1), self.n_voxels).view(batch, length, self.n_voxels)
         if "depth" in out:
             out["depth"] = out["depth"].float()

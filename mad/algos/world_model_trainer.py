@@ -28,6 +28,7 @@ from mad.envs.navigation import PROPRIOCEPTION_DIM, NavigationConfig, Navigation
 from mad.envs.policies import POLICIES, Policy, make_policy
 from mad.models.reconstruction import score_world_model
 from mad.models.world_model import Spaces, WorldModel, WorldModelConfig
+from mad.sim.fusion import REFERENCE_MAPS
 from mad.utils.checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
 from mad.utils.metrics import MetricLogger
 
@@ -96,9 +97,10 @@ def env_spaces(cfg: NavigationConfig) -> Spaces:
 
 
 def build_replay(capacity: int, env: NavigationEnv, spaces: Spaces) -> Replay:
-    return Replay(
-        capacity, env.n_envs, (spaces.height, spaces.width), spaces.sensory, spaces.actions, spaces.n_voxels, env.device
-    )
+    """A replay for ``env``'s entries (with its reference maps, when it makes them)."""
+    image = (spaces.height, spaces.width)
+    extra = REFERENCE_MAPS if env.cfg.reference_maps else ()
+    return Replay(capacity, env.n_envs, image, spaces.sensory, spaces.actions, spaces.n_voxels, env.device, extra)
 
 
 def evaluation_set(cfg: WorldModelTrainConfig) -> dict[str, torch.Tensor]:
@@ -116,13 +118,15 @@ def evaluation_set(cfg: WorldModelTrainConfig) -> dict[str, torch.Tensor]:
 
 
 def held_out_set(
-    cfg: WorldModelTrainConfig, envs: int, steps: int, scene: str | None = None
+    cfg: WorldModelTrainConfig, envs: int, steps: int, scene: str | None = None, references: bool = True
 ) -> dict[str, torch.Tensor]:
     """Sequences for scoring a trained model after the fact: like :func:`evaluation_set` but from episodes the run
-    never saw during training (seed ``seed + 2000``), ``envs`` x ``steps``, optionally in another scene kind."""
+    never saw during training (seed ``seed + 2000``), ``envs`` x ``steps``, optionally in another scene kind, with
+    the classical reference maps of :mod:`mad.sim.fusion` (``references``, grid-map runs only)."""
     env = (
         cfg.env if scene is None else dataclasses.replace(cfg.env, scene=dataclasses.replace(cfg.env.scene, kind=scene))
     )
+    env = dataclasses.replace(env, reference_maps=references and env.grid_maps)
     return evaluation_set(dataclasses.replace(cfg, env=env, eval_envs=envs, eval_steps=steps, seed=cfg.seed + 1000))
 
 

@@ -33,6 +33,7 @@ from mad.sim import dynamics, tensors
 from mad.sim.camera import Camera, CameraConfig
 from mad.sim.dynamics import DynamicsConfig, DynamicsParams, QuadState
 from mad.sim.frames import body_rotation, local_to_world, world_to_local, yaw_rotation
+from mad.sim.fusion import REFERENCE_MAPS, HitFusion
 from mad.sim.geometry import safe_norm
 from mad.sim.gridmap import Grid, GridConfig, occupancy
 from mad.sim.scene import Scene, SceneConfig, generate_scene
@@ -88,6 +89,7 @@ class NavigationConfig:
     compile: bool = False  # torch.compile the camera kernels (same output; compiles once, cached on disk)
     grid_maps: bool = False  # add robocentric "occupancy" and "visibility" maps [n, V] bool to the observation
     grid: GridConfig = field(default_factory=GridConfig)
+    reference_maps: bool = False  # also "fusion" / "fusion_no_ground" (mad.sim.fusion): classical occupancy references
 
     def __post_init__(self) -> None:
         check_range("env.n_envs", self.n_envs, 1, 1 << 22)
@@ -99,6 +101,8 @@ class NavigationConfig:
         check_range("env.privileged_obstacles", self.privileged_obstacles, 0, 256)
         if self.grid_maps and not self.render_depth:
             raise ConfigError("env.grid_maps=true needs the camera: the visibility map is built from the depth image")
+        if self.reference_maps and not self.grid_maps:
+            raise ConfigError("env.reference_maps=true needs env.grid_maps=true (the references are scored on them)")
         if not (self.device == "cpu" or self.device.startswith("cuda")):
             raise ConfigError(f"env.device={self.device!r} is not allowed; use cpu or cuda[:index]")
 
@@ -248,7 +252,13 @@ class NavigationEnv:
         self.camera = Camera(cfg.camera, self.device, compile=cfg.compile) if cfg.render_depth else None
         self.profile: dict[str, float] | None = None  # set to {} to accumulate seconds per phase
         self.grid = Grid(cfg.grid, self.device, compile=cfg.compile) if cfg.grid_maps else None
-        self.visibility = make_history(self.grid, self.n_envs) if self.grid is not None else None
+        self.mappers: list[tuple] = []  # (reset(ids), update(*frame, ids) -> maps): per-episode map builders
+        if self.grid is not None:
+            history = make_history(self.grid, self.n_envs)
+            self.mappers.append((history.reset, lambda *frame: {"visibility": history.update(*frame)}))
+            if cfg.reference_maps:
+                fusion = HitFusion(self.grid, self.n_envs)
+                self.mappers.append((fusion.reset, fusion.update))
         compiled = torch.compile if cfg.compile else (lambda fn: fn)
         self._transition = compiled(transition)
         self._state_observation = compiled(state_observation)
@@ -293,7 +303,8 @@ class NavigationEnv:
         if self.camera is not None:
             shapes["depth"] = (self.cfg.camera.height, self.cfg.camera.width)
         if self.grid is not None:
-            shapes["occupancy"] = shapes["visibility"] = (self.grid.n_voxels,)
+            for key in ("occupancy", "visibility", *(REFERENCE_MAPS if self.cfg.reference_maps else ())):
+                shapes[key] = (self.grid.n_voxels,)
         return shapes
 
     # ------------------------------------------------------------------------------------------- API
@@ -303,8 +314,8 @@ class NavigationEnv:
             spec = self._draw_episodes(self.n_envs)
             everyone = torch.arange(self.n_envs, device=self.device)
             self._install(everyone, spec, self._start_state(spec))
-            if self.visibility is not None:
-                self.visibility.reset(everyone)
+            for reset, _ in self.mappers:
+                reset(everyone)
             self.obs = self._observe(self.state, self.scene, self.mount, self.max_speed)
         return self.obs
 
@@ -492,8 +503,8 @@ class NavigationEnv:
         self, state: QuadState, scene: Scene, mount: Tensor, max_speed: Tensor, fresh_ids: Tensor | None = None
     ) -> dict[str, Tensor]:
         """Observation of ``state``: one row per env, then (when ``fresh_ids`` is given) one row per new episode
-        starting in the envs ``fresh_ids``. The visibility history takes the envs' frames, then restarts for the
-        new episodes with their first frames."""
+        starting in the envs ``fresh_ids``. The map builders (visibility history, references) take the envs'
+        frames, then restart for the new episodes with their first frames."""
         with self._phase("observation"):
             proprio, privileged = self._state_observation(state, scene, max_speed, self.cfg.privileged_obstacles)
         obs = {"proprioception": proprio, "privileged": privileged}
@@ -508,14 +519,15 @@ class NavigationEnv:
                 position, frame = state.position.detach(), yaw_rotation(state.heading.detach())
                 obs["occupancy"] = occupancy(self.grid, scene, position, frame)
                 frames = (obs["depth"], self.camera, origin, rotation, position, frame)
-                if fresh_ids is None:
-                    obs["visibility"] = self.visibility.update(*frames)
-                else:
-                    n = self.n_envs
-                    ending = self.visibility.update(*(x[:n] if torch.is_tensor(x) else x for x in frames))
-                    self.visibility.reset(fresh_ids)
-                    starting = self.visibility.update(*(x[n:] if torch.is_tensor(x) else x for x in frames), fresh_ids)
-                    obs["visibility"] = torch.cat([ending, starting])
+                n = self.n_envs
+                for reset, update in self.mappers:
+                    if fresh_ids is None:
+                        obs.update(update(*frames))
+                        continue
+                    ending = update(*(x[:n] if torch.is_tensor(x) else x for x in frames))
+                    reset(fresh_ids)
+                    starting = update(*(x[n:] if torch.is_tensor(x) else x for x in frames), fresh_ids)
+                    obs.update({key: torch.cat([ending[key], starting[key]]) for key in ending})
         return obs
 
 

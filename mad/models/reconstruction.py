@@ -16,7 +16,10 @@ such a step (the recorded actions; starts every ``stride`` steps where the episo
 
 and the same map scores for trivial predictors, so that a number means something: all-free occupancy (F1 0), the
 best constant maps, and the last observed frame's true maps (the previous step's for the posterior, the last
-context step's for the prior; a strong reference, since the maps change little per step).
+context step's for the prior; a strong reference, since the maps change little per step: the ceiling). Where the
+sequences hold the classical references of :mod:`mad.sim.fusion` (depth hits fused with the true poses, with and
+without a ground plane), the posterior scores them too (``reference/...``), and per level beside the previous
+step's true map (``reference_occupancy_f1_by_level``).
 """
 
 from __future__ import annotations
@@ -28,6 +31,7 @@ from mad.models.rssm import index
 from mad.models.world_model import UP, VELOCITY, WorldModel
 
 MAPS = ("occupancy", "visibility")
+REFERENCES = ("fusion", "fusion_no_ground")  # reference occupancy maps a held-out set may hold (mad.sim.fusion)
 
 
 def map_scores(occupancy: Tensor, visibility: Tensor, true_occupancy: Tensor, true_visibility: Tensor) -> dict:
@@ -165,6 +169,16 @@ def score_world_model(
         if last:
             result["posterior"].update({f"baseline/{k}": v for k, v in _baselines(truth, last).items()})
             result["posterior_occupancy_f1_by_level"] = _f1_by_level(decoded["occupancy"] > 0, truth, model)
+            references = {name: truth[name] for name in sequences if name not in decoded and name in REFERENCES}
+            for name, occupancy in references.items():
+                scores = map_scores(occupancy, truth["visibility"], truth["occupancy"], truth["visibility"])
+                result["posterior"].update(
+                    {f"reference/{name}_{k}": scores[f"occupancy_{k}"] for k in ("precision", "recall", "f1")}
+                )
+            references["last_frame"] = last["occupancy"]
+            result["reference_occupancy_f1_by_level"] = {
+                name: _f1_by_level(occupancy, truth, model) for name, occupancy in references.items()
+            }
         start_rows, start_steps = rollout_starts(is_first, context, horizon, stride)
         result["counts"] = {"scored_steps": int(rows.numel()), "rollouts": int(start_rows.numel())}
         if start_rows.numel() == 0:

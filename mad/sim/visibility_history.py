@@ -14,7 +14,9 @@ Two rules (``GridConfig.history``):
   observed segment inside the window passes through is marked, and a voxel is marked in addition only if an
   observed segment passes within one cell diagonal (``sqrt(3)`` cells, 0.17 m) of it. The map is a function of
   the stored segments and the current pose only: hovering keeps it unchanged, and a flight that sees nothing new
-  moves it with the drone without growth.
+  moves it with the drone without growth. Segments end ``END_SHORTENING`` short of their measured point (at most
+  1e-4 m): the window's cell faces lie on world multiples of the cell, the flat ground at z = 0 among them, and a
+  hit on the ground would otherwise mark the cell below it by rounding, and with it voxels wholly underground.
 - ``anchors``: the paper's rule, ``VGM_t = current OR carry(VGM_{t-1})`` with the 8-anchor carry-over of
   :func:`mad.sim.gridmap.carry_visibility`, applied every step. Each carry can move a voxel into a neighbour when
   the step moves it by a fraction of a voxel, so the map grows with motion that observed nothing.
@@ -36,6 +38,7 @@ from mad.sim.camera import Camera
 from mad.sim.gridmap import Grid, _ray_voxels, carry_visibility, current_visibility
 
 LEVELS = 64  # window cells per column: the bits of one int64 word
+END_SHORTENING = 2e-5  # relative: segments stop this short of the measured point (1e-4 m at 5 m), see the docstring
 
 
 class AnchorHistory:
@@ -138,7 +141,7 @@ class ExactHistory:
         steps = max(0, min(sum(shape) - 3, math.floor(math.sqrt(3.0) * length) + 3))
         identity = torch.eye(3, device=depth.device, dtype=depth.dtype).expand(k, 3, 3)
         args = (
-            depth.reshape(k, -1),
+            depth.reshape(k, -1) * (1.0 - END_SHORTENING),
             camera.pixel_directions,
             camera_origin,
             camera_rotation,

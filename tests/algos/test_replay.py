@@ -161,3 +161,19 @@ def test_terminal_fraction_zero_is_the_uniform_sample_and_all_terminations_get_d
     batch = replay.sample(200, 5, torch.Generator().manual_seed(1), terminal_fraction=1.0)
     last = {tuple(entry) for entry in batch["proprioception"][:, -1, :2].long().tolist()}
     assert last == {(1, 25), (1, 33)}
+
+
+def test_extra_maps_are_stored_packed_and_returned_as_bool():
+    replay = Replay(40, 2, (2, 3), 9, 3, N_VOXELS, extra_maps=("fusion",))
+    g = torch.Generator().manual_seed(0)
+    maps = []
+    for _ in range(5):
+        fusion = torch.rand(2, N_VOXELS, generator=g) < 0.3
+        maps.append(fusion)
+        entry = {key: torch.zeros(2, *shape) for key, shape in (("depth", (2, 3)), ("proprioception", (9,)))}
+        for key in ("occupancy", "visibility"):
+            entry[key] = torch.zeros(2, N_VOXELS, dtype=torch.bool)
+        replay.add({**entry, "fusion": fusion})
+    out = replay.sequences()
+    assert out["fusion"].dtype == torch.bool and torch.equal(out["fusion"], torch.stack(maps, 1))
+    assert replay.data["fusion"].dtype == torch.uint8

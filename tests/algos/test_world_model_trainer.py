@@ -113,6 +113,10 @@ def test_cli_train_eval_and_picture(tmp_path, capsys):
     scores = lines[-1]
     assert {"posterior", "prior"} <= set(scores) and len(scores["prior"]) == 16
     assert "baseline/all_free_occupancy_f1" in scores["posterior"]
+    references = scores["reference_occupancy_f1_by_level"]  # the classical references, per level (mad.sim.fusion)
+    assert set(references) == {"fusion", "fusion_no_ground", "last_frame"}
+    assert all(len(levels) == len(scores["posterior_occupancy_f1_by_level"]) for levels in references.values())
+    assert scores["posterior"]["reference/fusion_f1"] >= scores["posterior"]["reference/fusion_no_ground_f1"] > 0
     assert (
         main(
             ["viz", "wm", str(run / CHECKPOINT), "--out", str(tmp_path / "wm.png"), "--curves", str(tmp_path / "c.png")]

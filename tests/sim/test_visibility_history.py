@@ -24,7 +24,7 @@ from mad.sim.scene import SceneConfig, generate_scene
 from mad.sim.visibility_history import AnchorHistory, ExactHistory, make_history
 
 F64 = torch.float64
-TIE = 1e-5
+TIE = 2e-4  # metres: measure-zero ties, and the history's segment ends (at most 1e-4 m short)
 BACKENDS = pytest.mark.parametrize("backend", ["torch", "numba"])
 
 
