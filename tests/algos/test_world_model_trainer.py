@@ -140,8 +140,11 @@ def test_tiny_model_learns_the_maps(tmp_path, learning_seed, learning_record):
     all-free scoring 0); visibility IoU 0.35-0.37 -> 0.77-0.83 against the best constant map's 0.58-0.61
     (asserted > constant + 0.1 and > before + 0.1); velocity error 2.6-3.0 -> 1.1-1.7 m/s. Training 3,000 env
     steps instead of 2,000 did not make it steadier: seed 2's occupancy fell to F1 0.08 (average precision 0.15)."""
-    # the sweep above ran on the paper's anchor-rule maps; on the exact history's (the default since issue 22) seed 0
-    # reached visibility IoU 0.670 against the constant map's 0.596 (+0.1 not met): re-sweep before switching
+    # The sweep above ran on the paper's anchor-rule maps, and this test stays on them. On the exact history's maps
+    # (the default since issue 22; 8-seed sweep with this budget) the tiny model learns visibility (IoU 0.29-0.32 ->
+    # 0.64-0.68, but only +0.05 to +0.11 over the constant map's 0.55-0.63) and ranks occupancy above chance
+    # (average precision 1.50-3.19 x the occupied fraction) while its F1 fell for 4 of 8 seeds: the seen-only target
+    # is harder, so a test on it needs a longer budget, not looser bounds.
     overrides = [f"seed={learning_seed}", f"env.seed={learning_seed}", "model.occupancy_positive_weight=3"]
     overrides.append("env.grid.history=anchors")
     cfg = load_config(WorldModelTrainConfig, "wm/tiny", overrides)
