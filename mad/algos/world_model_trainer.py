@@ -55,6 +55,7 @@ class WorldModelTrainConfig:
     log_every: int = 50  # updates between metric records
     save_replay: bool = True  # write the replay beside checkpoints (resume without losing data)
     tensorboard: bool = True
+    init_from: str = ""  # a checkpoint whose world-model weights start this run (counters, optimiser start fresh)
 
     BEHAVIOURS: ClassVar[tuple[str, ...]] = POLICIES
 
@@ -130,6 +131,37 @@ def held_out_set(
     return evaluation_set(dataclasses.replace(cfg, env=env, eval_envs=envs, eval_steps=steps, seed=cfg.seed + 1000))
 
 
+def initialise_world_model(model: WorldModel, path: str, spaces: Spaces, device: torch.device) -> None:
+    """Load the world-model weights of the checkpoint ``path`` (a ``mad train-wm`` run or an agent's) into
+    ``model``: the same spaces and architecture (loss weights and learning rates may differ); a clear error
+    otherwise."""
+    if not Path(path).is_file():
+        raise ConfigError(f"init_from={path!r}: no such checkpoint file")
+    payload = load_checkpoint(path, device)
+    if "model" not in payload or "spaces" not in payload:
+        raise ConfigError(f"init_from={path!r} holds a {payload.get('kind')!r} checkpoint without a world model")
+    saved = Spaces(**payload["spaces"])
+    if saved != spaces:
+        raise ConfigError(f"init_from={path!r}: its world model was built for {saved}, this run's env has {spaces}")
+    mine = model.state_dict()
+    theirs = payload["model"]
+    different = sorted(
+        set(mine) ^ set(theirs) | {k for k in set(mine) & set(theirs) if mine[k].shape != theirs[k].shape}
+    )
+    if different:
+        saved_cfg = payload["config"]["model"]
+        fields = [
+            f"{k}={saved_cfg[k]!r} (here {getattr(model.cfg, k)!r})"
+            for k in saved_cfg
+            if saved_cfg[k] != getattr(model.cfg, k, None)
+        ]
+        raise ConfigError(
+            f"init_from={path!r}: the architectures differ ({len(different)} tensors, e.g. {different[0]}); its "
+            f"model config: {', '.join(fields) or 'equal'}"
+        )
+    model.load_state_dict(theirs)
+
+
 def updates_due(replay_ratio: float, collected: int, prefill: int, batch_entries: int, done: int) -> int:
     """World-model updates owed so that the replayed entries per env step collected after the prefill stay at
     ``replay_ratio`` (``batch_entries`` = batch size x sequence length per update; ``done`` already run)."""
@@ -165,6 +197,8 @@ class WorldModelTrainer:
         self.env = NavigationEnv(cfg.env)
         self.spaces = env_spaces(self.env.cfg)
         self.model = WorldModel(cfg.model, self.spaces).to(self.env.device)
+        if cfg.init_from and not resume:
+            initialise_world_model(self.model, cfg.init_from, self.spaces, self.env.device)
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=cfg.model.lr, eps=cfg.model.eps)
         self.build_agent()
         self.replay = build_replay(cfg.replay.capacity, self.env, self.spaces)

@@ -160,3 +160,26 @@ def test_tiny_model_learns_the_maps(tmp_path, learning_seed, learning_record):
     assert after["visibility_iou"] > after["baseline/constant_visibility_iou"] + 0.1
     assert after["visibility_iou"] > before["visibility_iou"] + 0.1
     assert after["velocity_error"] < before["velocity_error"]
+
+
+def test_init_from_starts_a_run_from_a_trained_world_model(tmp_path):
+    """``init_from``: a world-model run (here the target-velocity variant) starts a MAD-Dreamer run, whose model
+    then holds its weights (loss weights may differ); the counters and optimiser start fresh; another architecture
+    or a checkpoint without a world model is refused with the field named."""
+    from mad.algos.dreamer_trainer import DreamerTrainConfig, DreamerTrainer
+
+    source = WorldModelTrainer(_config(), tmp_path / "wm")
+    source.train(progress=False)
+    path = tmp_path / "wm" / CHECKPOINT
+    cfg = load_config(DreamerTrainConfig, "mad-dreamer/tiny", [f"init_from={path}", "model.grid_scale=0.5", *SHORT])
+    trainer = DreamerTrainer(cfg, tmp_path / "dreamer")
+    expected = source.model.state_dict()
+    assert all(torch.equal(value, expected[key]) for key, value in trainer.model.state_dict().items())
+    assert trainer.updates == 0 and trainer.env_steps == 0
+    trainer.train(progress=False)  # the reward and continuation heads go on learning from the agent's flights
+    reward = [key for key in expected if key.startswith("reward_head.")]
+    assert reward and any(not torch.equal(trainer.model.state_dict()[key], expected[key]) for key in reward)
+    with pytest.raises(ConfigError, match=r"init_from=.*architectures differ.*deter=64 \(here 32\)"):
+        WorldModelTrainer(_config(f"init_from={path}", "model.deter=32"), tmp_path / "bad")
+    with pytest.raises(ConfigError, match="init_from"):
+        WorldModelTrainer(_config(f"init_from={tmp_path / 'missing.pt'}"), tmp_path / "bad2")
