@@ -20,12 +20,17 @@ from torch.distributions import Independent
 from mad.algos.collect import ReplayWriter, normalise_action
 from mad.algos.ppo import ActorNetworkConfig, GaussianHead
 from mad.algos.replay import ReplayConfig
-from mad.algos.world_model_trainer import build_replay, env_spaces, updates_due, world_model_step
+from mad.algos.world_model_trainer import (
+    build_replay,
+    env_spaces,
+    updates_due,
+    world_model_checkpoint,
+    world_model_step,
+)
 from mad.config import ConfigError, check_range, from_dict, to_dict
 from mad.envs.navigation import NavigationEnv
 from mad.models.distributions import symlog
 from mad.models.world_model import TARGET_VELOCITY, Spaces, WorldModel, WorldModelConfig
-from mad.utils.checkpoint import load_checkpoint
 
 
 @dataclass
@@ -49,13 +54,8 @@ class MADFeaturesConfig:
 
 def load_frozen_world_model(path: str, spaces: Spaces, device: torch.device) -> WorldModel:
     """The world model of a checkpoint, frozen; it must be built for the env's camera and grid."""
-    payload = load_checkpoint(path, device)
-    if "model" not in payload or "spaces" not in payload:
-        raise ValueError(f"{path!r} holds a {payload['kind']!r} checkpoint without a world model")
-    saved = Spaces(**payload["spaces"])
-    if saved != spaces:
-        raise ValueError(f"the world model in {path!r} was built for {saved}, the env has {spaces}")
-    model = WorldModel(from_dict(WorldModelConfig, payload["config"]["model"]), saved).to(device)
+    payload = world_model_checkpoint(path, spaces, device, "mad.checkpoint")
+    model = WorldModel(from_dict(WorldModelConfig, payload["config"]["model"]), spaces).to(device)
     model.load_state_dict(payload["model"])
     return model.eval().requires_grad_(False)
 

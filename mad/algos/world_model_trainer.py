@@ -131,18 +131,24 @@ def held_out_set(
     return evaluation_set(dataclasses.replace(cfg, env=env, eval_envs=envs, eval_steps=steps, seed=cfg.seed + 1000))
 
 
-def initialise_world_model(model: WorldModel, path: str, spaces: Spaces, device: torch.device) -> None:
-    """Load the world-model weights of the checkpoint ``path`` (a ``mad train-wm`` run or an agent's) into
-    ``model``: the same spaces and architecture (loss weights and learning rates may differ); a clear error
-    otherwise."""
+def world_model_checkpoint(path: str, spaces: Spaces, device: torch.device, field: str) -> dict:
+    """The payload of the checkpoint ``path`` (a ``mad train-wm`` run or an agent's), which must hold a world model
+    built for ``spaces``; errors name the config ``field`` that gave the path."""
     if not Path(path).is_file():
-        raise ConfigError(f"init_from={path!r}: no such checkpoint file")
+        raise ConfigError(f"{field}={path!r}: no such checkpoint file")
     payload = load_checkpoint(path, device)
     if "model" not in payload or "spaces" not in payload:
-        raise ConfigError(f"init_from={path!r} holds a {payload.get('kind')!r} checkpoint without a world model")
+        raise ConfigError(f"{field}={path!r} holds a {payload.get('kind')!r} checkpoint without a world model")
     saved = Spaces(**payload["spaces"])
     if saved != spaces:
-        raise ConfigError(f"init_from={path!r}: its world model was built for {saved}, this run's env has {spaces}")
+        raise ConfigError(f"{field}={path!r}: its world model was built for {saved}, this run's env has {spaces}")
+    return payload
+
+
+def initialise_world_model(model: WorldModel, path: str, spaces: Spaces, device: torch.device) -> None:
+    """Load the world-model weights of the checkpoint ``path`` into ``model``: the same spaces and architecture
+    (loss weights and learning rates may differ); a clear error otherwise."""
+    payload = world_model_checkpoint(path, spaces, device, "init_from")
     mine = model.state_dict()
     theirs = payload["model"]
     different = sorted(
