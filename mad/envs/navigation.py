@@ -252,13 +252,8 @@ class NavigationEnv:
         self.camera = Camera(cfg.camera, self.device, compile=cfg.compile) if cfg.render_depth else None
         self.profile: dict[str, float] | None = None  # set to {} to accumulate seconds per phase
         self.grid = Grid(cfg.grid, self.device, compile=cfg.compile) if cfg.grid_maps else None
-        self.mappers: list[tuple] = []  # (reset(ids), update(*frame, ids) -> maps): per-episode map builders
-        if self.grid is not None:
-            history = make_history(self.grid, self.n_envs)
-            self.mappers.append((history.reset, lambda *frame: {"visibility": history.update(*frame)}))
-            if cfg.reference_maps:
-                fusion = HitFusion(self.grid, self.n_envs)
-                self.mappers.append((fusion.reset, fusion.update))
+        self.visibility = make_history(self.grid, self.n_envs) if self.grid is not None else None
+        self.fusion = HitFusion(self.grid, self.n_envs) if cfg.reference_maps else None
         compiled = torch.compile if cfg.compile else (lambda fn: fn)
         self._transition = compiled(transition)
         self._state_observation = compiled(state_observation)
@@ -314,8 +309,9 @@ class NavigationEnv:
             spec = self._draw_episodes(self.n_envs)
             everyone = torch.arange(self.n_envs, device=self.device)
             self._install(everyone, spec, self._start_state(spec))
-            for reset, _ in self.mappers:
-                reset(everyone)
+            for builder in (self.visibility, self.fusion):
+                if builder is not None:
+                    builder.reset(everyone)
             self.obs = self._observe(self.state, self.scene, self.mount, self.max_speed)
         return self.obs
 
@@ -519,15 +515,14 @@ class NavigationEnv:
                 position, frame = state.position.detach(), yaw_rotation(state.heading.detach())
                 obs["occupancy"] = occupancy(self.grid, scene, position, frame)
                 frames = (obs["depth"], self.camera, origin, rotation, position, frame)
-                n = self.n_envs
-                for reset, update in self.mappers:
-                    if fresh_ids is None:
-                        obs.update(update(*frames))
-                        continue
-                    ending = update(*(x[:n] if torch.is_tensor(x) else x for x in frames))
-                    reset(fresh_ids)
-                    starting = update(*(x[n:] if torch.is_tensor(x) else x for x in frames), fresh_ids)
-                    obs.update({key: torch.cat([ending[key], starting[key]]) for key in ending})
+                if fresh_ids is None:
+                    obs["visibility"] = self.visibility.update(*frames)
+                    if self.fusion is not None:
+                        obs.update(self.fusion.update(*frames))
+                else:
+                    obs["visibility"] = self.visibility.restart(fresh_ids, *frames)
+                    if self.fusion is not None:
+                        obs.update(self.fusion.restart(fresh_ids, *frames))
         return obs
 
 

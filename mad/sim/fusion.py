@@ -18,6 +18,7 @@ from torch import Tensor
 
 from mad.sim.camera import Camera
 from mad.sim.gridmap import Grid
+from mad.sim.visibility_history import restart_update
 
 LATTICE = 8  # kept points per voxel side
 REFERENCE_MAPS = ("fusion", "fusion_no_ground")  # the maps of HitFusion.update (observation keys in the env)
@@ -31,6 +32,9 @@ class HitFusion:
         self.step = grid.voxel_size / LATTICE
         self.points: list[Tensor] = [torch.zeros(0, 3, dtype=torch.long, device=grid.device)] * n_envs
         self.lowest = torch.full((n_envs,), math.inf, dtype=torch.float64, device=grid.device)
+
+    def restart(self, restart: Tensor, *frame) -> dict[str, Tensor]:
+        return restart_update(self, restart, *frame)
 
     def reset(self, ids: Tensor) -> None:
         for env in ids.tolist():

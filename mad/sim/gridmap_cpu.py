@@ -180,29 +180,35 @@ def _carry(previous, planar, offset, move, anchor_x, anchor_y, out):
                         out[env, ix, iy, iz] = (word >> iz) & 1
 
 
-def history_update(words: Tensor, walk: tuple, window_shape, view: tuple, span: int) -> Tensor:
+def history_update(
+    words: Tensor, walk: tuple, window_shape, view: tuple, span: int, fresh: Tensor | None = None
+) -> Tensor:
     """The exact history's update in one pass per env: OR the cells of the walks ``walk`` = (index, total,
     constants) of ``gridmap._ray_setup_core`` over the window of shape ``window_shape`` into ``words`` [k, W, W]
     int64 (in place), then the view [k, X, Y, Z] bool of ``view`` = (centre [k, X, Y, 2] float64 window
     coordinates of the grid columns' centres, axes [k, 4] float64 (cos, sin, AABB bound, rotated-axes bound),
     level masks [k, Z] int64, first candidate window column per axis [k, X, Y, 2] int64) over ``span``
     candidates per axis, the arithmetic of ``visibility_history._view_torch``. Per env, the view reads the words
-    its walk has just brought into cache."""
+    its walk has just brought into cache. Rows beyond ``words``' envs (new episodes) mark ``fresh`` [m, W, W]."""
     centre, _, masks, _ = view
     k, nx, ny, _ = centre.shape
     out = torch.zeros(k, nx, ny, masks.shape[1], dtype=torch.uint8)
     _threads()
-    _mark_and_view(*_walk_arrays(*walk), *window_shape, words.numpy(), *(_array(t) for t in view), span, out.numpy())
+    fresh = words[:0] if fresh is None else fresh
+    arrays = (words.numpy(), fresh.numpy(), *(_array(t) for t in view))
+    _mark_and_view(*_walk_arrays(*walk), *window_shape, *arrays, span, out.numpy())
     return out.view(torch.bool)
 
 
 @numba.njit(parallel=True, cache=True, nogil=True, boundscheck=False)
 def _mark_and_view(index, total, first_x, first_y, first_z, gap_x, gap_y, gap_z, step_x, step_y, step_z,
-                   wx, wy, wz, words, centre, axes, level_masks, start, span, out):  # fmt: skip
-    for env in prange(index.shape[0]):
-        _walk_env(env, index, total, first_x, first_y, first_z, gap_x, gap_y, gap_z, step_x, step_y, step_z,
-                  wx, wy, wz, words[env].reshape(wx * wy))  # fmt: skip
-        _view_env(words[env], centre[env], axes[env], level_masks[env], start[env], span, out[env])
+                   wx, wy, wz, words, fresh, centre, axes, level_masks, start, span, out):  # fmt: skip
+    n = words.shape[0]
+    for row in prange(index.shape[0]):
+        target = words[row] if row < n else fresh[row - n]
+        _walk_env(row, index, total, first_x, first_y, first_z, gap_x, gap_y, gap_z, step_x, step_y, step_z,
+                  wx, wy, wz, target.reshape(wx * wy))  # fmt: skip
+        _view_env(target, centre[row], axes[row], level_masks[row], start[row], span, out[row])
 
 
 @numba.njit(cache=True, nogil=True, boundscheck=False, inline="always")

@@ -21,10 +21,11 @@ Two rules (``GridConfig.history``):
   :func:`mad.sim.gridmap.carry_visibility`, applied every step. Each carry can move a voxel into a neighbour when
   the step moves it by a fraction of a voxel, so the map grows with motion that observed nothing.
 
-Both are objects with the same two calls: ``reset(ids)`` when envs start new episodes (nothing seen) and
+Both are objects with the same calls: ``reset(ids)`` when envs start new episodes (nothing seen),
 ``update(depth, camera, camera_origin, camera_rotation, position, rotation, ids=None)``, which adds the frame's
 segments and returns the visibility map [k, V] bool of the envs ``ids`` (all when None) in the local frame of
-``position`` / ``rotation`` (``world_from_local`` yaw rotations, as everywhere in :mod:`mad.sim.gridmap`).
+``position`` / ``rotation`` (``world_from_local`` yaw rotations, as everywhere in :mod:`mad.sim.gridmap`), and
+``restart(ids, ...)`` for a step at which envs start new episodes (:func:`restart_update`).
 """
 
 from __future__ import annotations
@@ -53,6 +54,9 @@ class AnchorHistory:
 
     def reset(self, ids: Tensor) -> None:
         self.map[ids] = False
+
+    def restart(self, restart: Tensor, *frame) -> Tensor:
+        return restart_update(self, restart, *frame)
 
     @torch.no_grad()
     def update(self, depth, camera, camera_origin, camera_rotation, position, rotation, ids=None) -> Tensor:
@@ -88,6 +92,28 @@ class ExactHistory:
         origin = self.origin if ids is None else self.origin[ids]
         low = origin.double() * self.cell
         return low, low + torch.tensor([self.width, self.width, LEVELS], dtype=torch.float64) * self.cell
+
+    @torch.no_grad()
+    def restart(self, restart: Tensor, depth, camera, camera_origin, camera_rotation, position, rotation) -> Tensor:
+        """:func:`restart_update` in one kernel call on the numba backend: the new episodes' rows mark fresh
+        words, which replace the envs' words after the envs' own rows are done."""
+        if self.grid.backend != "numba":
+            return restart_update(self, restart, depth, camera, camera_origin, camera_rotation, position, rotation)
+        from mad.sim.gridmap_cpu import history_update
+
+        n = self.words.shape[0]
+        fresh = torch.zeros(restart.numel(), self.width, self.width, dtype=torch.int64, device=self.words.device)
+        placed = torch.cat([self.placed, torch.zeros_like(restart, dtype=torch.bool)])
+        origin = torch.cat([self.origin, torch.zeros(restart.numel(), 3, dtype=torch.int64, device=restart.device)])
+        _, origin = self._follow(self.words, origin, placed, position)  # moves only placed windows: rows < n
+        walk, shape = self._walk_setup(origin, depth, camera, camera_origin, camera_rotation)
+        view = _view_geometry(self.grid, self.cell, origin, position, rotation)
+        visible = history_update(self.words, walk, shape, view, self.span, fresh)
+        self.words[restart] = fresh
+        self.origin.copy_(origin[:n])
+        self.origin[restart] = origin[n:]
+        self.placed[:] = True
+        return visible.reshape(depth.shape[0], self.grid.n_voxels)
 
     @torch.no_grad()
     def update(self, depth, camera, camera_origin, camera_rotation, position, rotation, ids=None) -> Tensor:
@@ -157,6 +183,21 @@ class ExactHistory:
         if self.grid.backend == "numba":
             return self.grid._ray_setup_core(*args), shape
         return args, shape
+
+
+def restart_update(builder, restart: Tensor, depth, camera, camera_origin, camera_rotation, position, rotation):
+    """A map builder's step at which the envs ``restart`` start new episodes: rows ``[:n]`` of the frame are every
+    env's (its episode's last frame), rows ``[n:]`` the first frames of the new episodes, in the order of
+    ``restart``. Returns the maps of all rows (a tensor, or a dict of them, like ``builder.update``):
+    ``update(rows[:n])``, then ``reset(restart)`` and ``update(rows[n:], ids=restart)``."""
+    n = depth.shape[0] - restart.numel()
+    frames = (depth, camera_origin, camera_rotation, position, rotation)
+    ending = builder.update(frames[0][:n], camera, *(x[:n] for x in frames[1:]))
+    builder.reset(restart)
+    starting = builder.update(frames[0][n:], camera, *(x[n:] for x in frames[1:]), ids=restart)
+    if isinstance(ending, dict):
+        return {key: torch.cat([ending[key], starting[key]]) for key in ending}
+    return torch.cat([ending, starting])
 
 
 def make_history(grid: Grid, n_envs: int) -> ExactHistory | AnchorHistory:

@@ -21,7 +21,7 @@ from mad.sim.camera import Camera, CameraConfig
 from mad.sim.frames import body_rotation, yaw_rotation
 from mad.sim.gridmap import Grid, GridConfig
 from mad.sim.scene import SceneConfig, generate_scene
-from mad.sim.visibility_history import AnchorHistory, ExactHistory, make_history
+from mad.sim.visibility_history import AnchorHistory, ExactHistory, make_history, restart_update
 
 F64 = torch.float64
 TIE = 2e-4  # metres: measure-zero ties, and the history's segment ends (at most 1e-4 m short)
@@ -217,3 +217,27 @@ def test_update_of_a_subset_matches_the_full_batch():
         got = part.update(depth[ids], camera, origin[ids], camera_rotation[ids], position[ids], rotation[ids], ids)
         assert torch.equal(got, expected[ids])
     assert torch.equal(part.words[ids], full.words[ids]) and not part.words[1].any()
+
+
+def test_restart_in_one_call_matches_update_reset_update():
+    """The env's step with new episodes (rows [:n] every env's last frame, rows [n:] the new episodes' first
+    frames): the exact history's one-call ``restart`` gives what update, reset and update of the subset give."""
+    camera = Camera(CameraConfig(height=9, width=16))
+    grid = Grid(GridConfig())
+    fused, reference = make_history(grid, 3), make_history(grid, 3)
+    views = list(_flight("forest", 9, 6, 10, camera))  # envs 3-5 provide the new episodes' frames
+    for step, _, depth, origin, camera_rotation, position, rotation in views:
+        if step == 0:
+            for history in (fused, reference):
+                history.reset(torch.arange(3))
+        if step % 3 != 2:
+            frame = (depth[:3], camera, origin[:3], camera_rotation[:3], position[:3], rotation[:3])
+            assert torch.equal(fused.update(*frame), reference.update(*frame))
+            continue
+        restart = torch.tensor([2, 0])
+        rows = torch.tensor([0, 1, 2, 3, 5])
+        frame = (depth[rows], camera, origin[rows], camera_rotation[rows], position[rows], rotation[rows])
+        got = fused.restart(restart, *frame)
+        expected = restart_update(reference, restart, *frame)
+        assert got.shape == (5, grid.n_voxels) and torch.equal(got, expected)
+        assert torch.equal(fused.words, reference.words) and torch.equal(fused.origin, reference.origin)
