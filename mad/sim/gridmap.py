@@ -162,9 +162,14 @@ class Grid:
         A segment of length l (voxel units) crosses at most ``floor(|d_a|) + 1`` planes of axis a and
         ``sum |d_a| <= sqrt(3) l``; it also crosses at most ``X + Y + Z - 3`` planes inside the grid.
         """
-        length = camera.max_ray_length / self.voxel_size * (1 + 1e-5)
-        x, y, z = self.shape
-        return max(0, min(x + y + z - 3, math.floor(math.sqrt(3.0) * length) + 3))
+        return walk_steps(camera.max_ray_length, self.voxel_size, self.shape)
+
+
+def walk_steps(max_ray_length: float, voxel_size: float, shape) -> int:
+    """:meth:`Grid.ray_steps` for segments up to ``max_ray_length`` (m) in a grid of cubes of ``voxel_size`` and
+    ``shape`` (X, Y, Z)."""
+    length = max_ray_length / voxel_size * (1 + 1e-5)
+    return max(0, min(sum(shape) - 3, math.floor(math.sqrt(3.0) * length) + 3))
 
 
 def _resolve_backend(cfg: GridConfig, device: torch.device) -> str:

@@ -36,7 +36,7 @@ import torch
 from torch import Tensor
 
 from mad.sim.camera import Camera
-from mad.sim.gridmap import Grid, _ray_voxels, carry_visibility, current_visibility
+from mad.sim.gridmap import Grid, _ray_voxels, carry_visibility, current_visibility, walk_steps
 
 LEVELS = 64  # window cells per column: the bits of one int64 word
 END_SHORTENING = 2e-5  # relative: segments stop this short of the measured point (1e-4 m at 5 m), see the docstring
@@ -91,7 +91,8 @@ class ExactHistory:
         """World boxes (low [k, 3], high [k, 3], metres) of the windows: what the history can remember."""
         origin = self.origin if ids is None else self.origin[ids]
         low = origin.double() * self.cell
-        return low, low + torch.tensor([self.width, self.width, LEVELS], dtype=torch.float64) * self.cell
+        size = torch.tensor([self.width, self.width, LEVELS], dtype=torch.float64, device=low.device)
+        return low, low + size * self.cell
 
     @torch.no_grad()
     def restart(self, restart: Tensor, depth, camera, camera_origin, camera_rotation, position, rotation) -> Tensor:
@@ -163,8 +164,7 @@ class ExactHistory:
         frame's pixel segments, clipped to the window, and the window's shape."""
         k = depth.shape[0]
         shape = (self.width, self.width, LEVELS)
-        length = camera.max_ray_length / self.cell * (1 + 1e-5)
-        steps = max(0, min(sum(shape) - 3, math.floor(math.sqrt(3.0) * length) + 3))
+        steps = walk_steps(camera.max_ray_length, self.cell, shape)
         identity = torch.eye(3, device=depth.device, dtype=depth.dtype).expand(k, 3, 3)
         args = (
             depth.reshape(k, -1) * (1.0 - END_SHORTENING),
