@@ -181,64 +181,83 @@ def _carry(previous, planar, offset, move, anchor_x, anchor_y, out):
 
 
 def history_update(
-    words: Tensor, walk: tuple, window_shape, view: tuple, span: int, fresh: Tensor | None = None
+    words: Tensor, walk: tuple, window_shape, pose: Tensor, constants: tuple, grid_shape, span: int, fresh=None
 ) -> Tensor:
     """The exact history's update in one pass per env: OR the cells of the walks ``walk`` = (index, total,
     constants) of ``gridmap._ray_setup_core`` over the window of shape ``window_shape`` into ``words`` [k, W, W]
-    int64 (in place), then the view [k, X, Y, Z] bool of ``view`` = (centre [k, X, Y, 2] float64 window
-    coordinates of the grid columns' centres, axes [k, 4] float64 (cos, sin, AABB bound, rotated-axes bound),
-    level masks [k, Z] int64, first candidate window column per axis [k, X, Y, 2] int64) over ``span``
-    candidates per axis, the arithmetic of ``visibility_history._view_torch``. Per env, the view reads the words
-    its walk has just brought into cache. Rows beyond ``words``' envs (new episodes) mark ``fresh`` [m, W, W]."""
-    centre, _, masks, _ = view
-    k, nx, ny, _ = centre.shape
-    out = torch.zeros(k, nx, ny, masks.shape[1], dtype=torch.uint8)
+    int64 (in place), then the view [k, X, Y, Z] bool (``grid_shape``) of the grid at ``pose`` [k, 5] float64
+    (``visibility_history._view_pose``; ``constants``: grid low corner x, y, z, voxel side and window cell side
+    in metres) over ``span`` candidate window columns per axis: the geometry of
+    ``visibility_history._view_geometry`` and the tests of ``_view_torch``, operation for operation. Per env, the
+    view reads the words its walk has just brought into cache. Rows beyond ``words``' envs (new episodes) mark
+    ``fresh`` [m, W, W]."""
+    nx, ny, nz = grid_shape
+    out = torch.zeros(pose.shape[0], nx, ny, nz, dtype=torch.uint8)
     _threads()
     fresh = words[:0] if fresh is None else fresh
-    arrays = (words.numpy(), fresh.numpy(), *(_array(t) for t in view))
-    _mark_and_view(*_walk_arrays(*walk), *window_shape, *arrays, span, out.numpy())
+    low_x, low_y, low_z, voxel, cell = (float(c) for c in constants)
+    _mark_and_view(*_walk_arrays(*walk), *window_shape, words.numpy(), fresh.numpy(), _array(pose),
+                   low_x, low_y, low_z, voxel, cell, span, out.numpy())  # fmt: skip
     return out.view(torch.bool)
 
 
 @numba.njit(parallel=True, cache=True, nogil=True, boundscheck=False)
 def _mark_and_view(index, total, first_x, first_y, first_z, gap_x, gap_y, gap_z, step_x, step_y, step_z,
-                   wx, wy, wz, words, fresh, centre, axes, level_masks, start, span, out):  # fmt: skip
+                   wx, wy, wz, words, fresh, pose, low_x, low_y, low_z, voxel, cell, span, out):  # fmt: skip
     n = words.shape[0]
     for row in prange(index.shape[0]):
         target = words[row] if row < n else fresh[row - n]
         _walk_env(row, index, total, first_x, first_y, first_z, gap_x, gap_y, gap_z, step_x, step_y, step_z,
                   wx, wy, wz, target.reshape(wx * wy))  # fmt: skip
-        _view_env(target, centre[row], axes[row], level_masks[row], start[row], span, out[row])
+        _view_env(target, pose[row], low_x, low_y, low_z, voxel, cell, span, out[row])
 
 
 @numba.njit(cache=True, nogil=True, boundscheck=False, inline="always")
-def _view_env(words, centre, axes, level_masks, start, span, out):
-    """Per grid column of one env: OR of the level words of the window columns whose square overlaps the column's
-    rotated square (separating axes: window x, y and the grid's rotated x, y; strict), then one AND per level."""
-    nx, ny, _ = centre.shape
+def _view_env(words, pose, low_x, low_y, low_z, voxel, cell, span, out):
+    """One env's view: per grid column (centre and candidate window columns as ``_view_geometry`` computes them),
+    the OR of the level words of the window columns whose square overlaps the column's rotated square
+    (separating axes: window x, y and the grid's rotated x, y; strict), then one AND per level mask."""
+    nx, ny, nz = out.shape
     width = words.shape[0]
-    nz = level_masks.shape[0]
-    half_cell = centre.dtype.type(0.5)
-    cos, sin, bound_xy, bound_uv = axes[0], axes[1], axes[2], axes[3]
+    levels = 64
+    drone_x, drone_y, drone_z, cos, sin = pose[0], pose[1], pose[2], pose[3], pose[4]
+    half = voxel / (2 * cell)
+    spread = abs(cos) + abs(sin)
+    bound_xy = 0.5 + half * spread
+    bound_uv = half + 0.5 * spread
+    margin = half * spread
+    masks = np.zeros(nz, np.int64)
+    for iz in range(nz):
+        bottom = drone_z + (low_z + iz * voxel) / cell
+        first = min(max(np.floor(bottom), 0.0), float(levels))
+        last = min(max(np.ceil(bottom + voxel / cell) - 1, -1.0), float(levels - 1))
+        if last >= first:
+            upper = np.int64(0) if last >= levels - 1 else np.int64(1) << np.int64(last + 1)
+            masks[iz] = upper - (np.int64(1) << np.int64(first))
     for ix in range(nx):
+        x = (low_x + (ix + 0.5) * voxel) / cell
         for iy in range(ny):
-            q_x, q_y = centre[ix, iy, 0], centre[ix, iy, 1]
+            y = (low_y + (iy + 0.5) * voxel) / cell
+            q_x = drone_x + cos * x - sin * y
+            q_y = drone_y + sin * x + cos * y
+            start_x = np.int64(np.floor(q_x - 1.0 - margin) + 1.0)
+            start_y = np.int64(np.floor(q_y - 1.0 - margin) + 1.0)
             column = np.int64(0)
             for a in range(span):
-                i = start[ix, iy, 0] + a
+                i = start_x + a
                 if i < 0 or i >= width:
                     continue
-                d_x = i + half_cell - q_x
+                d_x = i + 0.5 - q_x
                 if abs(d_x) >= bound_xy:
                     continue
                 for b in range(span):
-                    j = start[ix, iy, 1] + b
+                    j = start_y + b
                     if j < 0 or j >= width:
                         continue
                     word = words[i, j]
                     if word & ~column == 0:  # nothing new: skip the overlap tests
                         continue
-                    d_y = j + half_cell - q_y
+                    d_y = j + 0.5 - q_y
                     if abs(d_y) >= bound_xy:
                         continue
                     if abs(cos * d_x + sin * d_y) >= bound_uv or abs(cos * d_y - sin * d_x) >= bound_uv:
@@ -247,5 +266,5 @@ def _view_env(words, centre, axes, level_masks, start, span, out):
             if column == 0:
                 continue
             for iz in range(nz):
-                if column & level_masks[iz]:
+                if column & masks[iz]:
                     out[ix, iy, iz] = 1

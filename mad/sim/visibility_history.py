@@ -108,8 +108,10 @@ class ExactHistory:
         origin = torch.cat([self.origin, torch.zeros(restart.numel(), 3, dtype=torch.int64, device=restart.device)])
         _, origin = self._follow(self.words, origin, placed, position)  # moves only placed windows: rows < n
         walk, shape = self._walk_setup(origin, depth, camera, camera_origin, camera_rotation)
-        view = _view_geometry(self.grid, self.cell, origin, position, rotation)
-        visible = history_update(self.words, walk, shape, view, self.span, fresh)
+        pose = _view_pose(self.cell, origin, position, rotation)
+        visible = history_update(
+            self.words, walk, shape, pose, self._view_constants(), self.grid.shape, self.span, fresh
+        )
         self.words[restart] = fresh
         self.origin.copy_(origin[:n])
         self.origin[restart] = origin[n:]
@@ -121,16 +123,20 @@ class ExactHistory:
         words, origin, placed = _rows(ids, self.words, self.origin, self.placed)
         words, origin = self._follow(words, origin, placed, position)
         walk, shape = self._walk_setup(origin, depth, camera, camera_origin, camera_rotation)
-        view = _view_geometry(self.grid, self.cell, origin, position, rotation)
+        pose = _view_pose(self.cell, origin, position, rotation)
         if self.grid.backend == "numba":
             from mad.sim.gridmap_cpu import history_update
 
-            visible = history_update(words, walk, shape, view, self.span)
+            visible = history_update(words, walk, shape, pose, self._view_constants(), self.grid.shape, self.span)
         else:
             _or_cells_torch(words, _ray_voxels(*walk, trim=True))
-            visible = _view_torch(words, *view, self.span)
+            visible = _view_torch(words, *_view_geometry(self.grid, self.cell, pose), self.span)
         _store(ids, (self.words, self.origin, self.placed), (words, origin, torch.ones_like(placed)))
         return visible.reshape(words.shape[0], self.grid.n_voxels)
+
+    def _view_constants(self) -> tuple[float, ...]:
+        """The grid's geometry for the numba view kernel: (low x, y, z, voxel side, window cell side) in metres."""
+        return (*self.grid.low, self.grid.voxel_size, self.cell)
 
     def _follow(self, words: Tensor, origin: Tensor, placed: Tensor, position: Tensor) -> tuple[Tensor, Tensor]:
         """Place the windows of new episodes on the drone, and move (by whole cells) those the local grid would
@@ -247,10 +253,17 @@ def _or_cells_torch(words: Tensor, cells: Tensor) -> None:
     words |= bits.view_as(words)
 
 
-def _view_geometry(grid: Grid, cell: float, origin: Tensor, position: Tensor, rotation: Tensor):
-    """Inputs of the view kernels, float64 in window-cell units: (grid-column centres in the window [k, X, Y, 2],
-    per-env (cos, sin, AABB bound, rotated-axes bound) [k, 4], level masks [k, Z] int64, first candidate window
-    column per axis [k, X, Y, 2] int64).
+def _view_pose(cell: float, origin: Tensor, position: Tensor, rotation: Tensor) -> Tensor:
+    """[k, 5] float64: the drone in window-cell coordinates (x, y, z) and the (cos, sin) of the local grid's yaw."""
+    drone = (position.double() - origin.double() * cell) / cell
+    return torch.cat([drone, rotation[:, 0, :1].double(), rotation[:, 1, :1].double()], -1)
+
+
+def _view_geometry(grid: Grid, cell: float, pose: Tensor):
+    """Inputs of the torch view (:func:`_view_torch`), float64 in window-cell units, from ``pose`` [k, 5] of
+    :func:`_view_pose`: (grid-column centres in the window [k, X, Y, 2], per-env (cos, sin, AABB bound,
+    rotated-axes bound) [k, 4], level masks [k, Z] int64, first candidate window column per axis [k, X, Y, 2]
+    int64); the numba kernel (``gridmap_cpu._view_env``) computes the same per env, operation for operation.
 
     A grid column is a square of half side ``h = voxel_size / (2 cell)`` rotated by the yaw; its axis-aligned
     bounding box has half side ``e = h (|cos| + |sin|)`` and a window cell's projection on a rotated axis has half
@@ -258,11 +271,10 @@ def _view_geometry(grid: Grid, cell: float, origin: Tensor, position: Tensor, ro
     of d are ``< h + (|cos| + |sin|) / 2`` (d: cell centre minus column centre). At most 7 window columns per axis
     pass the first test (an open interval of length 1 + 2 e <= 1 + 2 sqrt(2) h: :func:`candidates` per axis)."""
     nx, ny, nz = grid.shape
-    f64 = torch.float64
-    cos, sin = rotation[:, 0, 0].double(), rotation[:, 1, 0].double()
-    drone = (position.double() - origin.double() * cell) / cell  # [k, 3] window coordinates
-    x = (grid.low[0] + (torch.arange(nx, device=position.device, dtype=f64) + 0.5) * grid.voxel_size) / cell
-    y = (grid.low[1] + (torch.arange(ny, device=position.device, dtype=f64) + 0.5) * grid.voxel_size) / cell
+    f64, device = torch.float64, pose.device
+    drone, cos, sin = pose[:, :3], pose[:, 3], pose[:, 4]
+    x = (grid.low[0] + (torch.arange(nx, device=device, dtype=f64) + 0.5) * grid.voxel_size) / cell
+    y = (grid.low[1] + (torch.arange(ny, device=device, dtype=f64) + 0.5) * grid.voxel_size) / cell
     x, y = x[None, :, None], y[None, None, :]
     c, s = cos[:, None, None], sin[:, None, None]
     centre = torch.stack([drone[:, 0, None, None] + c * x - s * y, drone[:, 1, None, None] + s * x + c * y], -1)
@@ -270,7 +282,7 @@ def _view_geometry(grid: Grid, cell: float, origin: Tensor, position: Tensor, ro
     spread = cos.abs() + sin.abs()
     axes = torch.stack([cos, sin, 0.5 + half * spread, half + 0.5 * spread], -1)
     start = (torch.floor(centre - 1.0 - (half * spread)[:, None, None, None]) + 1.0).long()
-    levels = torch.arange(nz, device=position.device, dtype=f64)
+    levels = torch.arange(nz, device=device, dtype=f64)
     bottom = drone[:, 2:3] + (grid.low[2] + levels * grid.voxel_size) / cell  # [k, Z]
     first = torch.floor(bottom).clamp(0, LEVELS).long()
     last = (torch.ceil(bottom + grid.voxel_size / cell) - 1).clamp(-1, LEVELS - 1).long()
