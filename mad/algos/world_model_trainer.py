@@ -94,6 +94,12 @@ def env_spaces(cfg: NavigationConfig) -> Spaces:
         sensory=PROPRIOCEPTION_DIM,
         actions=3,
         grid_shape=cfg.grid.shape,
+        hfov_deg=float(camera.hfov_deg),
+        vfov_deg=float(camera.vfov_deg),
+        mount_offset=camera.mount_offset,
+        mount_pitch_deg=float(camera.mount_pitch_deg),
+        grid_low=(cfg.grid.x_range[0], cfg.grid.y_range[0], cfg.grid.z_range[0]),
+        voxel_size=float(cfg.grid.voxel_size),
     )
 
 

@@ -12,6 +12,8 @@ import math
 import torch
 from torch import Tensor, nn
 
+from mad.sim.frames import body_rotation
+
 
 class MLP(nn.Sequential):
     """``layers`` hidden blocks of ``units`` (Linear, LayerNorm, SiLU), then a linear output of ``out`` (none if
@@ -144,3 +146,112 @@ class ConvGridDecoder(nn.Module):
         image = self.project(feature.reshape(-1, feature.shape[-1])).view(-1, self.width, *self.coarse)
         logits = self.ups(image).view(-1, self.maps, z, x, y).permute(0, 1, 3, 4, 2)  # [N, maps, X, Y, Z]
         return logits.reshape(*lead, self.maps, n)
+
+
+class LiftedDepthEncoder(nn.Module):
+    """Depth image [..., H, W] (metres) and body z axis ``up`` [..., 3] (local frame) -> feature [..., out]: the
+    frame lifted into the robocentric grid, then encoded in plan view.
+
+    The known camera geometry (pixel directions with unit forward component, mount offset and nominal mount
+    rotation) and the attitude that ``up`` gives (``body_rotation``'s convention: body x in the vertical plane of
+    the heading) place every pixel's return, and ``free_samples`` evenly spaced points of its ray before it (to
+    ``max_range`` for a pixel without a return), in the grid's voxels; per voxel the counts of hits and of free
+    samples (``log1p``-scaled) and the mean offset of its hits from its centre (in voxels: where in the voxel the
+    surface lies, which decides whether the centre is inside) are an image of ``5 Z`` channels over the X-Y plane,
+    encoded by ``stages`` stride-2
+    convolutions (``channels * 2^k``), flattened, then Linear -> LayerNorm -> SiLU. Why: the decoders must place
+    obstacle surfaces at the right voxel, and a CNN on the perspective image learns that transform slowly; here it
+    is given, and the model learns what the observation means (shapes behind surfaces, memory, motion). No pose
+    enters: the grid moves with the drone, as the maps do; the mount's random jitter stays unknown."""
+
+    def __init__(
+        self,
+        pixel_directions: Tensor,
+        mount_offset: Tensor,
+        mount_rotation: Tensor,
+        max_range: float,
+        grid_low: tuple[float, float, float],
+        voxel_size: float,
+        grid_shape: tuple[int, int, int],
+        channels: int,
+        stages: int,
+        out: int,
+        free_samples: int = 6,
+    ):
+        super().__init__()
+        self.max_range, self.voxel_size = float(max_range), float(voxel_size)
+        self.grid_shape = tuple(grid_shape)
+        self.register_buffer("pixel_directions", pixel_directions.float().clone(), persistent=False)  # [P, 3]
+        self.register_buffer("mount_offset", mount_offset.float().clone(), persistent=False)  # [3] body frame
+        self.register_buffer("mount_rotation", mount_rotation.float().clone(), persistent=False)  # body_from_camera
+        self.register_buffer("grid_low", torch.tensor(grid_low, dtype=torch.float32), persistent=False)
+        fractions = (torch.arange(free_samples, dtype=torch.float32) + 0.5) / free_samples
+        self.register_buffer("fractions", fractions, persistent=False)  # [S] along each ray, before its end
+        x, y, z = self.grid_shape
+        coarse, strides = _upsampling_plan((x, y), stages)
+        blocks: list[nn.Module] = []
+        inputs = 5 * z
+        for stage, stride in enumerate(strides[::-1]):
+            c = channels * 2**stage
+            if stage == 0:  # a patch embedding: kernel = stride, a quarter of the FLOPs of the 5 Z input channels
+                kernel, padding = stride, 0
+            else:
+                kernel, padding = tuple(4 if s == 2 else 3 for s in stride), 1
+            blocks += [nn.Conv2d(inputs, c, kernel, stride, padding, bias=False), nn.GroupNorm(1, c), nn.SiLU()]
+            inputs = c
+        self.convs = nn.Sequential(*blocks)
+        self.project = nn.Sequential(
+            nn.Linear(inputs * math.prod(coarse), out, bias=False), nn.LayerNorm(out), nn.SiLU()
+        )
+        self.out_features = out
+
+    def lift(self, depth: Tensor, up: Tensor) -> Tensor:
+        """The plan-view image [N, 5 Z, X, Y] of the frames ``depth`` [N, H, W] seen at attitude ``up`` [N, 3]:
+        channels (feature, level), features log1p hit count, log1p free-sample count, mean hit offset from the
+        voxel centre in voxels along x, y, z (numba on CPU, :meth:`lift_sums` elsewhere)."""
+        n = depth.shape[0]
+        heading = torch.tensor([1.0, 0.0], device=up.device).expand(n, 2)
+        body = body_rotation(up.float(), heading)  # [N, 3, 3] local_from_body (the heading is local x)
+        camera = body @ self.mount_rotation  # local_from_camera
+        origin = body @ self.mount_offset  # [N, 3]
+        depth = depth.reshape(n, -1)
+        if depth.device.type == "cpu":
+            from mad.models.lift_cpu import lift_image
+
+            geometry = (self.max_range, self.grid_low, self.voxel_size, self.grid_shape)
+            return lift_image(depth, camera, origin, self.pixel_directions, self.fractions, *geometry)
+        sums = self.lift_sums(depth, camera, origin)
+        mean_offset = sums[:, 2:] / sums[:, :1].clamp_min(1.0)
+        features = torch.cat([torch.log1p(sums[:, :2]), mean_offset], 1)  # [N, 5, X, Y, Z]
+        return features.permute(0, 1, 4, 2, 3).reshape(n, -1, *self.grid_shape[:2])
+
+    def lift_sums(self, depth: Tensor, camera: Tensor, origin: Tensor) -> Tensor:
+        """The torch reference of the lift (any device): sums [N, 5, X, Y, Z] (hit count, free-sample count,
+        summed hit offsets) of depth [N, P] seen by cameras ``camera`` [N, 3, 3] (local_from_camera) at
+        ``origin`` [N, 3]."""
+        n = depth.shape[0]
+        x, y, z = self.grid_shape
+        volume = x * y * z
+        rays = torch.einsum("nij,pj->npi", camera, self.pixel_directions)  # [N, P, 3]
+        d = depth.float().clamp(max=self.max_range)  # [N, P]
+        along = torch.cat([d[..., None] * self.fractions, d[..., None]], -1)  # [N, P, S + 1]
+        points = origin[:, None, None] + along[..., None] * rays[:, :, None]  # [N, P, S + 1, 3]
+        scaled = (points - self.grid_low) / self.voxel_size
+        cell = torch.floor(scaled).long()
+        inside = ((cell >= 0) & (cell < torch.tensor([x, y, z], device=cell.device))).all(-1)
+        env = torch.arange(n, device=d.device)[:, None, None] * (5 * volume)
+        voxel = (cell[..., 0] * y + cell[..., 1]) * z + cell[..., 2] + env  # [N, P, S + 1] flat (feature 0)
+        hit = inside[..., -1] & (d < self.max_range)  # [N, P]: a pixel's end point is a return
+        free_voxel = voxel[..., :-1][inside[..., :-1]] + volume
+        hit_voxel = voxel[..., -1][hit]
+        offset = (scaled[..., -1, :] - cell[..., -1, :] - 0.5)[hit]  # [hits, 3] in voxels
+        ones = torch.ones(free_voxel.numel() + hit_voxel.numel(), device=depth.device)
+        index = torch.cat([free_voxel, hit_voxel, *(hit_voxel + (2 + axis) * volume for axis in range(3))])
+        weight = torch.cat([ones, *offset.unbind(-1)])
+        return torch.bincount(index, weight, minlength=n * 5 * volume).float().view(n, 5, x, y, z)
+
+    def forward(self, depth: Tensor, up: Tensor) -> Tensor:
+        lead = depth.shape[:-2]
+        with torch.no_grad():
+            image = self.lift(depth.reshape(-1, *depth.shape[-2:]), up.reshape(-1, 3))
+        return self.project(self.convs(image).flatten(1)).reshape(*lead, -1)

@@ -23,7 +23,10 @@ Measured: lower held-out open-loop velocity errors, no larger action-response ga
 Variants (one switch each, :class:`WorldModelConfig`): the reconstruction ``target``; ``sensory_encoder`` off
 (depth-only input); ``sensory_decoder`` on ``attached`` or ``detached`` (h, z) (the paper's reconstruction study);
 ``task_agnostic`` (no reward decoder and the target-directed velocity neither input nor target: the recipe for
-MAD-PPO / MAD-SHAC); ``depth_decoder="detached"`` for pictures only.
+MAD-PPO / MAD-SHAC); ``depth_decoder="detached"`` for pictures only; ``encoder="lifted"`` (not in the paper):
+the depth frame is first placed in the robocentric grid with the known camera geometry and the attitude the
+sensory up vector gives (``networks.LiftedDepthEncoder``), then encoded in plan view, instead of a CNN on the
+perspective image.
 """
 
 from __future__ import annotations
@@ -38,8 +41,17 @@ from torch import Tensor, nn
 
 from mad.config import ConfigError, check_choice, check_range
 from mad.models.distributions import TwoHot, categorical_kl, free_bits_kl, symexp, symlog
-from mad.models.networks import MLP, ConvGridDecoder, DenseGridDecoder, DepthDecoder, DepthEncoder
+from mad.models.networks import (
+    MLP,
+    ConvGridDecoder,
+    DenseGridDecoder,
+    DepthDecoder,
+    DepthEncoder,
+    LiftedDepthEncoder,
+)
 from mad.models.rssm import RSSM, State, index
+from mad.sim.camera import Camera, CameraConfig
+from mad.sim.frames import DEG, euler_to_matrix
 
 TARGET_VELOCITY = slice(0, 3)  # of the 9-d sensory vector [v_tar, v, up]
 VELOCITY = slice(3, 6)
@@ -69,6 +81,7 @@ class WorldModelConfig:
     cnn_stages: int = 3
     embed: int = 256  # depth feature size
     sensory_embed: int = 64
+    encoder: str = "cnn"  # depth encoder: "cnn" on the image (DreamerV3), or "lifted" into the grid first
     unimix: float = 0.01
     reward_bins: int = 255
     kl_dynamics: float = 0.5
@@ -90,6 +103,7 @@ class WorldModelConfig:
         check_choice("model.sensory_decoder", self.sensory_decoder, ("attached", "detached", "off"))
         check_choice("model.depth_decoder", self.depth_decoder, ("off", "detached"))
         check_choice("model.grid_head", self.grid_head, ("dense", "conv"))
+        check_choice("model.encoder", self.encoder, ("cnn", "lifted"))
         for name in (
             "deter", "groups", "classes", "units", "grid_units", "grid_channels", "cnn_channels", "embed",
             "sensory_embed",
@@ -129,9 +143,17 @@ class Spaces:
     sensory: int = 9
     actions: int = 3
     grid_shape: tuple[int, int, int] = (20, 20, 10)
+    hfov_deg: float = 87.0  # camera geometry and grid placement: what the lifted encoder needs (model.encoder)
+    vfov_deg: float = 58.0
+    mount_offset: tuple[float, float, float] = (0.2, 0.0, 0.05)
+    mount_pitch_deg: float = 0.0
+    grid_low: tuple[float, float, float] = (-3.0, -4.0, -2.0)
+    voxel_size: float = 0.4
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "grid_shape", tuple(int(n) for n in self.grid_shape))
+        for name in ("mount_offset", "grid_low"):
+            object.__setattr__(self, name, tuple(float(v) for v in getattr(self, name)))
 
     @property
     def n_voxels(self) -> int:
@@ -144,8 +166,12 @@ class WorldModel(nn.Module):
         self.cfg, self.spaces = cfg, spaces
         self.sensory_dims = cfg.sensory_dims
         n_sensory = len(self.sensory_dims)
-        self.image_encoder = DepthEncoder(
-            spaces.height, spaces.width, spaces.max_range, cfg.cnn_channels, cfg.cnn_stages, cfg.embed
+        self.image_encoder = (
+            lifted_encoder(spaces, cfg.cnn_channels, cfg.grid_stages, cfg.embed)
+            if cfg.encoder == "lifted"
+            else DepthEncoder(
+                spaces.height, spaces.width, spaces.max_range, cfg.cnn_channels, cfg.cnn_stages, cfg.embed
+            )
         )
         embed = cfg.embed
         self.sensory_encoder = None
@@ -174,8 +200,9 @@ class WorldModel(nn.Module):
 
     # --------------------------------------------------------------------------------------------- forward
     def encode(self, depth: Tensor, sensory: Tensor) -> Tensor:
-        """Observation embedding [..., E] from depth [..., H, W] (m) and the 9-d sensory vector [..., 9]."""
-        x = self.image_encoder(depth)
+        """Observation embedding [..., E] from depth [..., H, W] (m) and the 9-d sensory vector [..., 9] (the lifted
+        encoder also reads its up vector: the attitude that places the frame in the grid)."""
+        x = self.image_encoder(depth, sensory[..., UP]) if self.cfg.encoder == "lifted" else self.image_encoder(depth)
         if self.sensory_encoder is not None:
             x = torch.cat([x, self.sensory_encoder(symlog(sensory[..., self.sensory_dims]))], -1)
         return x
@@ -313,3 +340,24 @@ class WorldModel(nn.Module):
         }
         counts["total"] = sum(p.numel() for p in self.parameters())
         return counts
+
+
+def lifted_encoder(spaces: Spaces, channels: int, stages: int, out: int) -> LiftedDepthEncoder:
+    """The lifted depth encoder for the camera and grid of ``spaces`` (nominal mount: no jitter)."""
+    camera = Camera(
+        CameraConfig(
+            height=spaces.height,
+            width=spaces.width,
+            hfov_deg=spaces.hfov_deg,
+            vfov_deg=spaces.vfov_deg,
+            max_range=spaces.max_range,
+            mount_offset=spaces.mount_offset,
+            mount_pitch_deg=spaces.mount_pitch_deg,
+        )
+    )
+    zero = torch.tensor(0.0)
+    mount = euler_to_matrix(zero, torch.tensor(spaces.mount_pitch_deg * DEG), zero)
+    return LiftedDepthEncoder(
+        camera.pixel_directions, camera.mount_offset, mount, spaces.max_range, spaces.grid_low, spaces.voxel_size,
+        spaces.grid_shape, channels, stages, out,
+    )  # fmt: skip

@@ -41,6 +41,7 @@ VARIANTS = {
     "task-agnostic": {"task_agnostic": True},
     "depth-for-pictures": {"depth_decoder": "detached"},
     "conv-grid-head": {"grid_head": "conv"},
+    "lifted-encoder": {"encoder": "lifted"},
 }
 
 
