@@ -247,6 +247,12 @@ def _add_eval(commands) -> None:
         "time. With --plot, also fly 4 episodes and draw their trajectories.",
     )
     p.add_argument("checkpoint", metavar="CHECKPOINT")
+    p.add_argument(
+        "--latent",
+        choices=("mode", "sample"),
+        help="agents on a world model: act on the posterior's latent mode (default; what the ONNX export computes) "
+        "or on a sample of it (what the actor was trained on; seeded by --seed)",
+    )
     _add_scene_arguments(p)
     p.set_defaults(func=_cmd_eval)
 
@@ -296,8 +302,9 @@ def eval_env_config(env, args: argparse.Namespace):
 def _cmd_eval(args: argparse.Namespace) -> int:
     from mad.algos.checkpoints import load_agent
 
-    policy, cfg = load_agent(args.checkpoint)
-    return _score(policy, eval_env_config(cfg.env, args), args, {"checkpoint": args.checkpoint})
+    policy, cfg = load_agent(args.checkpoint, latent=args.latent)
+    source = {"checkpoint": args.checkpoint, **({"latent": args.latent} if args.latent else {})}
+    return _score(policy, eval_env_config(cfg.env, args), args, source)
 
 
 def _score(policy, env_cfg, args: argparse.Namespace, source: dict) -> int:

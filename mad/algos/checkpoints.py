@@ -10,12 +10,12 @@ import torch
 from mad.algos.dreamer import ActorCritic
 from mad.algos.dreamer_trainer import DreamerTrainConfig
 from mad.algos.features import FeatureActor
-from mad.algos.latent_policy import LatentActor
+from mad.algos.latent_policy import LATENTS, LatentActor
 from mad.algos.mad_on_policy import MADPPOTrainConfig, MADSHACTrainConfig
 from mad.algos.ppo_trainer import PPOPolicy, PPOTrainConfig, build_depth_actor
 from mad.algos.shac_trainer import SHACTrainConfig
 from mad.algos.world_model_trainer import WorldModelTrainConfig, env_spaces
-from mad.config import from_dict
+from mad.config import ConfigError, check_choice, from_dict
 from mad.envs.navigation import NavigationEnv
 from mad.envs.policies import Policy
 from mad.models.world_model import Spaces, WorldModel, WorldModelConfig
@@ -73,12 +73,17 @@ def load_dreamer(
 
 
 def load_agent(
-    path: str | Path, device: torch.device | str = "cpu", deterministic: bool = True
+    path: str | Path, device: torch.device | str = "cpu", deterministic: bool = True, latent: str | None = None
 ) -> tuple[Callable[[NavigationEnv], Policy], object]:
     """A policy factory ``env -> policy`` for the agent of a checkpoint (mean actions unless not
-    ``deterministic``) and the run config."""
+    ``deterministic``; ``latent``: the posterior's latent ``mode`` or a ``sample`` for agents on a world model,
+    see :class:`~mad.algos.latent_policy.LatentPolicy`) and the run config."""
+    if latent is not None:
+        check_choice("latent", latent, LATENTS)
     payload, cfg = load_run(path, device)
     if payload["kind"] in ("ppo", "shac"):  # the same depth actor
+        if latent is not None:
+            raise ConfigError(f"latent={latent!r}: the {payload['kind']} agent of {str(path)!r} has no latent state")
 
         def depth_policy(env: NavigationEnv) -> Policy:
             actor = build_depth_actor(cfg, env)
@@ -87,7 +92,7 @@ def load_agent(
 
         return depth_policy, cfg
     model, actor = _latent_agent(payload, cfg, path, device)
-    return (lambda env: actor.policy(model, env, deterministic)), cfg
+    return (lambda env: actor.policy(model, env, deterministic, latent)), cfg
 
 
 def load_latent_agent(path: str | Path, device: torch.device | str = "cpu") -> tuple[WorldModel, LatentActor, object]:

@@ -9,15 +9,19 @@ from torch import Tensor, nn
 from torch.distributions import Distribution
 
 from mad.algos.collect import denormalise_action
+from mad.config import check_choice
 from mad.envs.navigation import NavigationEnv
 from mad.models.world_model import WorldModel
+
+LATENTS = ("mode", "sample")  # how an evaluated policy takes the posterior's categorical latents
 
 
 class LatentPolicy:
     """Carries the posterior state of ``model`` from step to step (resetting where ``obs["is_first"]``) and acts
     with ``act(features [n, F], obs) -> distribution over normalised actions``: obs -> action (m/s^2).
-    ``deterministic`` (evaluation) takes the posterior's latent mode and the mean action, which is exactly what an
-    exported policy computes (:mod:`mad.deploy.export`); otherwise both are sampled (exploration)."""
+    ``deterministic`` (evaluation) takes the mean action, otherwise it is sampled (exploration). ``latent``: the
+    posterior's latent ``mode`` (what an exported policy computes by default, :mod:`mad.deploy.export`) or a
+    ``sample`` (what the actor was trained on); default: the mode when deterministic, else a sample."""
 
     def __init__(
         self,
@@ -25,16 +29,19 @@ class LatentPolicy:
         act: Callable[[Tensor, dict[str, Tensor]], Distribution],
         env: NavigationEnv,
         deterministic: bool = False,
+        latent: str | None = None,
     ):
+        latent = latent or ("mode" if deterministic else "sample")
+        check_choice("latent", latent, LATENTS)
         self.model, self.act, self.env, self.deterministic = model, act, env, deterministic
+        self.sample_latent = latent == "sample"
         self.state = model.rssm.initial(env.n_envs, env.device)
         self.action = torch.zeros(env.n_envs, env.action_dim, device=env.device)  # previous, normalised
 
     @torch.no_grad()
     def __call__(self, obs: dict[str, Tensor]) -> Tensor:
         embed = self.model.encode(obs["depth"], obs["proprioception"])
-        sample = not self.deterministic
-        self.state = self.model.rssm.posterior_step(self.state, self.action, embed, obs["is_first"], sample)
+        self.state = self.model.rssm.posterior_step(self.state, self.action, embed, obs["is_first"], self.sample_latent)
         policy = self.act(self.state.feature, obs)
         action = policy.mean if self.deterministic else policy.sample()
         self.action = action.clamp(-1.0, 1.0)
@@ -60,5 +67,9 @@ class LatentActor(nn.Module):
         """Mean normalised action [..., A] (in [-1, 1])."""
         return self.actor.mean_action(self._inputs(feature, proprioception))
 
-    def policy(self, model: WorldModel, env: NavigationEnv, deterministic: bool) -> LatentPolicy:
-        return LatentPolicy(model, lambda feature, obs: self(feature, obs["proprioception"]), env, deterministic)
+    def policy(
+        self, model: WorldModel, env: NavigationEnv, deterministic: bool, latent: str | None = None
+    ) -> LatentPolicy:
+        return LatentPolicy(
+            model, lambda feature, obs: self(feature, obs["proprioception"]), env, deterministic, latent
+        )

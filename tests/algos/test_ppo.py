@@ -96,6 +96,8 @@ def test_train_checkpoint_resume_and_eval(tmp_path):
     policy, cfg = load_agent(run / CHECKPOINT)
     scores = evaluate_policy(cfg.env, policy, episodes=3)
     assert scores["episodes"] == 3
+    with pytest.raises(ConfigError, match=r"latent='sample'.*no latent state"):
+        load_agent(run / CHECKPOINT, latent="sample")
 
 
 def test_nan_stops_with_intact_checkpoint(tmp_path):
