@@ -75,6 +75,7 @@ def time_onnx(
         "stoch": runtime.stoch,
         "previous_action": runtime.previous_action,
         "is_first": runtime.is_first,
+        "latent_noise": runtime.latent_noise(),
     }
     for _ in range(calls):
         start = time.perf_counter()
@@ -90,11 +91,12 @@ def time_eager(step: PolicyStep, env: NavigationEnv, threads: int, calls: int) -
     depth, sensory = obs["depth"], obs["proprioception"]
     deter, stoch = torch.zeros(1, rssm.deter), torch.zeros(1, rssm.groups * rssm.classes)
     action, is_first = torch.zeros(1, 3), torch.zeros(1, dtype=torch.bool)
+    noise = torch.full((1, rssm.groups * rssm.classes), 0.5)  # the latent mode
     times = []
     with torch.inference_mode():
         for i in range(calls + 50):
             start = time.perf_counter()
-            _, action, deter, stoch = step(depth, sensory, deter, stoch, action, is_first)
+            _, action, deter, stoch = step(depth, sensory, deter, stoch, action, is_first, noise)
             if i >= 50:
                 times.append(time.perf_counter() - start)
     return percentiles(times)

@@ -247,14 +247,18 @@ def _add_eval(commands) -> None:
         "time. With --plot, also fly 4 episodes and draw their trajectories.",
     )
     p.add_argument("checkpoint", metavar="CHECKPOINT")
+    _add_latent_argument(p)
+    _add_scene_arguments(p)
+    p.set_defaults(func=_cmd_eval)
+
+
+def _add_latent_argument(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--latent",
         choices=("mode", "sample"),
-        help="agents on a world model: act on the posterior's latent mode (default; what the ONNX export computes) "
-        "or on a sample of it (what the actor was trained on; seeded by --seed)",
+        help="agents on a world model: act on the posterior's latent mode (default; deterministic) or on a sample "
+        "of it (what the actor was trained on; seeded by --seed)",
     )
-    _add_scene_arguments(p)
-    p.set_defaults(func=_cmd_eval)
 
 
 def _add_scene_arguments(p: argparse.ArgumentParser) -> None:
@@ -369,6 +373,7 @@ def _add_fly(commands) -> None:
         "of mad eval.",
     )
     p.add_argument("directory", metavar="DIR", help="a folder written by mad export")
+    _add_latent_argument(p)
     _add_scene_arguments(p)
     p.add_argument("--threads", type=int, default=1, help="onnxruntime threads (default: %(default)s)")
     p.add_argument("--precision", choices=["float32", "int8"], default="float32", help="graph (default: %(default)s)")
@@ -379,8 +384,9 @@ def _cmd_fly(args: argparse.Namespace) -> int:
     from mad.deploy.fly import deployed_policy, exported_env_config
 
     env_cfg = eval_env_config(exported_env_config(args.directory), args)
-    policy = deployed_policy(args.directory, args.threads, args.precision)
-    return _score(policy, env_cfg, args, {"policy": args.directory, "precision": args.precision})
+    latent = args.latent or "mode"
+    policy = deployed_policy(args.directory, args.threads, args.precision, latent, args.seed)
+    return _score(policy, env_cfg, args, {"policy": args.directory, "precision": args.precision, "latent": latent})
 
 
 def _add_eval_wm(commands) -> None:

@@ -3,9 +3,11 @@ DreamerV3, MAD-PPO, MAD-SHAC) as one ONNX policy.
 
 DIR holds
 
-- ``policy.onnx``: (depth, sensory, deter, stoch, previous_action, is_first) -> (command, action, next_deter,
-  next_stoch): image and sensory encoders, the RSSM posterior step (latent *mode*, so deterministic) and the
-  actor's mean;
+- ``policy.onnx``: (depth, sensory, deter, stoch, previous_action, is_first, latent_noise) -> (command, action,
+  next_deter, next_stoch): image and sensory encoders, the RSSM posterior step and the actor's mean; the posterior
+  latent is drawn by Gumbel-max from ``latent_noise`` (uniform in (0, 1)): a constant (the runtime's default, 0.5)
+  gives the latent *mode*, so a deterministic policy, seeded uniforms a sample (the behaviour the actor was
+  trained on);
 - ``policy_int8.onnx`` with ``--int8``: the same graph with int8 weights (onnxruntime dynamic quantisation), for
   an onboard CPU where the float graph is memory-bound;
 - ``policy.json``: every input and output (shape, dtype, units, frame), the action box, the camera model and grid
@@ -30,6 +32,7 @@ from torch import Tensor, nn
 from mad.algos.checkpoints import CONFIGS, load_latent_agent
 from mad.algos.latent_policy import LatentActor
 from mad.config import ConfigError, to_dict
+from mad.deploy.runtime import SCHEMA
 from mad.envs.navigation import PROPRIOCEPTION_DIM, NavigationConfig
 from mad.models.rssm import State
 from mad.models.world_model import WorldModel
@@ -37,7 +40,6 @@ from mad.sim.dynamics import action_box
 from mad.sim.gridmap import GridConfig
 from mad.utils.io import atomic_write
 
-SCHEMA = 1
 OPSET = 18
 FILES = {"float32": "policy.onnx", "int8": "policy_int8.onnx"}  # precision -> graph
 MANIFEST = "policy.json"
@@ -45,8 +47,9 @@ SENSORY_LAYOUT = ["v_tar_x", "v_tar_y", "v_tar_z", "v_x", "v_y", "v_z", "z_body_
 
 
 class PolicyStep(nn.Module):
-    """One control step of a latent agent, deterministic: the posterior takes the latent mode and the actor its mean.
-    ``is_first`` [B] resets the recurrent state and previous action (an episode start)."""
+    """One control step of a latent agent: the posterior latent drawn with ``latent_noise`` [B, G C] (a constant:
+    the mode), the actor's mean. ``is_first`` [B] resets the recurrent state and previous action (an episode
+    start)."""
 
     def __init__(self, model: WorldModel, actor: LatentActor, action_low: Tensor, action_high: Tensor):
         super().__init__()
@@ -55,13 +58,21 @@ class PolicyStep(nn.Module):
         self.register_buffer("action_high", action_high.float())
 
     def forward(
-        self, depth: Tensor, sensory: Tensor, deter: Tensor, stoch: Tensor, previous_action: Tensor, is_first: Tensor
+        self,
+        depth: Tensor,
+        sensory: Tensor,
+        deter: Tensor,
+        stoch: Tensor,
+        previous_action: Tensor,
+        is_first: Tensor,
+        latent_noise: Tensor,
     ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         rssm = self.model.rssm
         latent = stoch.unflatten(-1, (rssm.groups, rssm.classes))
         state = State(deter, latent, latent)  # the logits of the previous step are not used by the next one
         embed = self.model.encode(depth, sensory)
-        posterior = rssm.posterior_step(state, previous_action, embed, is_first, sample=False)
+        noise = latent_noise.unflatten(-1, (rssm.groups, rssm.classes))
+        posterior = rssm.posterior_step(state, previous_action, embed, is_first, noise=noise)
         action = self.actor.mean_action(posterior.feature, sensory).clamp(-1.0, 1.0)
         command = self.action_low + (action + 1.0) * 0.5 * (self.action_high - self.action_low)
         return command, action, posterior.deter, posterior.stoch.flatten(-2)
@@ -95,6 +106,12 @@ def manifest(model: WorldModel, env: NavigationConfig, source: dict) -> dict:
                 "stoch": _spec(["B", stoch], "-", f"one-hot latent z ({rssm.groups} x {rssm.classes}), flattened"),
                 "previous_action": _spec(["B", 3], "-", "last normalised action output (zeros at a start)"),
                 "is_first": _spec(["B"], "-", "true at an episode start: resets state and action", "bool"),
+                "latent_noise": _spec(
+                    ["B", stoch],
+                    "-",
+                    "uniform (0, 1) noise of the posterior latent (Gumbel-max): constant (0.5) = the latent mode, "
+                    "independent uniforms = a sample",
+                ),
             },
             "outputs": {
                 "command": _spec(["B", 3], "m/s^2", f"thrust-acceleration command in the {local}"),
@@ -183,6 +200,7 @@ def export_agent(
         torch.zeros(batch, rssm.groups * rssm.classes),
         torch.zeros(batch, 3),
         torch.ones(batch, dtype=torch.bool),
+        torch.full((batch, rssm.groups * rssm.classes), 0.5),
     )
     graph = out / FILES["float32"]
     with torch.no_grad():

@@ -31,14 +31,17 @@ def odometry_of(env: NavigationEnv) -> Odometry:
 
 
 def deployed_policy(
-    directory: str | Path, threads: int = 1, precision: str = "float32"
+    directory: str | Path, threads: int = 1, precision: str = "float32", latent: str = "mode", seed: int = 0
 ) -> Callable[[NavigationEnv], Policy]:
     """A policy factory ``env -> policy`` flying the export in ``directory`` (checked against the env's camera and
-    grid) for all of the env's vehicles at once."""
+    grid) for all of the env's vehicles at once, on the latent mode or on samples seeded by ``seed``."""
 
     def factory(env: NavigationEnv) -> Policy:
         camera, grid = to_dict(env.cfg.camera), grid_definition(env.cfg.grid)
-        runtime = DeployedPolicy(directory, threads, batch=env.n_envs, camera=camera, grid=grid, precision=precision)
+        runtime = DeployedPolicy(
+            directory, threads, batch=env.n_envs, camera=camera, grid=grid, precision=precision, latent=latent,
+            seed=seed,
+        )  # fmt: skip
 
         def policy(obs: dict[str, Tensor]) -> Tensor:
             runtime.reset(starting=obs["is_first"].cpu().numpy())

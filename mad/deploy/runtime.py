@@ -23,7 +23,10 @@ import numba
 import numpy as np
 
 MANIFEST = "policy.json"
-SCHEMA = 1
+SCHEMA = 2  # manifest schema written by mad.deploy.export (2: the latent_noise input)
+
+
+LATENTS = ("mode", "sample")  # how the posterior latent is taken (see DeployedPolicy)
 
 
 class PolicyInputError(ValueError):
@@ -48,7 +51,9 @@ class Setpoint:
 
 class DeployedPolicy:
     """An exported policy and its recurrent state for ``batch`` vehicles. :meth:`reset` at the start of a flight
-    (or for the vehicles that start one), :meth:`act` once per control period (``manifest["dynamics"]["dt"]``)."""
+    (or for the vehicles that start one), :meth:`act` once per control period (``manifest["dynamics"]["dt"]``).
+    ``latent``: act on the posterior's latent ``mode`` (deterministic) or on a ``sample`` of it, drawn from a
+    generator seeded with ``seed`` (the behaviour the actor was trained on)."""
 
     def __init__(
         self,
@@ -59,6 +64,8 @@ class DeployedPolicy:
         camera: dict | None = None,
         grid: dict | None = None,
         precision: str = "float32",
+        latent: str = "mode",
+        seed: int = 0,
     ):
         import onnxruntime
 
@@ -68,6 +75,9 @@ class DeployedPolicy:
         if not 0.0 < float(hover_thrust) <= 1.0:
             raise PolicyInputError(f"hover_thrust={hover_thrust!r} must lie in (0, 1] (normalised thrust at hover)")
         self.hover_thrust = float(hover_thrust)
+        if latent not in LATENTS:
+            raise PolicyInputError(f"latent={latent!r} must be one of {', '.join(LATENTS)}")
+        self.latent, self.generator = latent, np.random.default_rng(seed)
         for name, expected in (("camera", camera), ("grid", grid)):
             if expected is not None:
                 _check_same_definition(name, self.manifest[name], expected, self.directory)
@@ -133,6 +143,7 @@ class DeployedPolicy:
             "stoch": self.stoch,
             "previous_action": self.previous_action,
             "is_first": self.is_first,
+            "latent_noise": self.latent_noise(),
         }
         command, action, self.deter, self.stoch = self.session.run(None, feed)
         self.previous_action = action
@@ -142,6 +153,13 @@ class DeployedPolicy:
             command, velocity, attitude, self.hover_thrust, dynamics["gravity"], dynamics["heading_gain"]
         )
         return Setpoint(command, quaternion, thrust)
+
+    def latent_noise(self) -> np.ndarray:
+        """[B, G C] uniforms for the posterior's Gumbel-max draw: 0.5 everywhere (the mode) or fresh samples."""
+        shape = (self.batch, self.stoch_size)
+        if self.latent == "mode":
+            return np.full(shape, 0.5, np.float32)
+        return self.generator.random(shape, dtype=np.float32)
 
     def _checked(self, odometry: Odometry, target, max_speed) -> tuple[np.ndarray, ...]:
         b = self.batch

@@ -74,6 +74,17 @@ def categorical_sample(logits: Tensor, unimix: float, generator: torch.Generator
     return sample + probs - probs.detach()
 
 
+def categorical_from_noise(logits: Tensor, unimix: float, noise: Tensor) -> Tensor:
+    """One-hot [..., groups, classes] drawn from the unimix probabilities by the Gumbel-max trick with uniform
+    ``noise`` in (0, 1) of the same shape (no gradient): ``argmax(log p - log(-log u))``. Independent uniforms give a
+    sample of the distribution :func:`categorical_sample` draws from; a constant ``u`` gives the mode. Why: a
+    deployed policy gets its randomness as an input (seeded by the caller), not from a generator in the graph."""
+    eps = torch.finfo(noise.dtype).eps
+    gumbel = -torch.log(-torch.log(noise.clamp(eps, 1.0 - eps)))
+    index = (torch.log(unimix_probs(logits, unimix)) + gumbel).argmax(-1)
+    return F.one_hot(index, logits.shape[-1]).to(logits.dtype)
+
+
 def categorical_mode(logits: Tensor) -> Tensor:
     """The most likely class of each group as one-hot [..., groups, classes] (no gradient)."""
     return F.one_hot(logits.argmax(-1), logits.shape[-1]).to(logits.dtype)

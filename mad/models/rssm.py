@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-from mad.models.distributions import categorical_mode, categorical_sample, unimix_probs
+from mad.models.distributions import categorical_from_noise, categorical_mode, categorical_sample, unimix_probs
 from mad.models.networks import MLP
 
 
@@ -78,7 +78,9 @@ class RSSM(nn.Module):
     def _logits(self, head: nn.Module, x: Tensor) -> Tensor:
         return head(x).view(*x.shape[:-1], self.groups, self.classes)
 
-    def _latent(self, logits: Tensor, sample: bool) -> Tensor:
+    def _latent(self, logits: Tensor, sample: bool, noise: Tensor | None = None) -> Tensor:
+        if noise is not None:
+            return categorical_from_noise(logits, self.unimix, noise)
         return categorical_sample(logits, self.unimix) if sample else categorical_mode(logits)
 
     def _sequence(self, state: State, action: Tensor) -> Tensor:
@@ -99,18 +101,22 @@ class RSSM(nn.Module):
         prior = self.img_step(state, action, sample)
         return self._posterior(prior.deter, embed, sample), prior
 
-    def posterior_step(self, state: State, action: Tensor, embed: Tensor, is_first: Tensor, sample: bool = True):
-        """The posterior of :meth:`obs_step` without computing the prior (acting, and exported policies)."""
+    def posterior_step(
+        self, state: State, action: Tensor, embed: Tensor, is_first: Tensor, sample: bool = True, noise=None
+    ) -> State:
+        """The posterior of :meth:`obs_step` without computing the prior (acting, and exported policies);
+        ``noise`` [B, G, C] uniform in (0, 1), if given, draws the latent by Gumbel-max instead
+        (:func:`~mad.models.distributions.categorical_from_noise`)."""
         state, action = self._reset(state, action, is_first)
-        return self._posterior(self._sequence(state, action), embed, sample)
+        return self._posterior(self._sequence(state, action), embed, sample, noise)
 
     def _reset(self, state: State, action: Tensor, is_first: Tensor) -> tuple[State, Tensor]:
         keep = (~is_first).to(action.dtype)[:, None]
         return State(state.deter * keep, state.stoch * keep[..., None], state.logits), action * keep
 
-    def _posterior(self, deter: Tensor, embed: Tensor, sample: bool) -> State:
+    def _posterior(self, deter: Tensor, embed: Tensor, sample: bool, noise: Tensor | None = None) -> State:
         logits = self._logits(self.posterior_head, torch.cat([deter, embed], -1))
-        return State(deter, self._latent(logits, sample), logits)
+        return State(deter, self._latent(logits, sample, noise), logits)
 
     def observe(
         self, embed: Tensor, action: Tensor, is_first: Tensor, state: State | None = None, sample: bool = True

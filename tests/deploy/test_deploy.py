@@ -52,15 +52,17 @@ def _env(checkpoint, n_envs: int, **changes) -> NavigationEnv:
     return NavigationEnv(dataclasses.replace(cfg.env, n_envs=n_envs, seed=7, grid_maps=False, **changes))
 
 
-@pytest.mark.parametrize("batch", [1, 4])
-def test_onnx_policy_matches_pytorch_over_a_closed_loop(exported, batch):
-    """100 steps, each side feeding back its own recurrent state and action: commands within 1e-5 m/s^2."""
+@pytest.mark.parametrize(("batch", "latent"), [(1, "mode"), (4, "mode"), (4, "sample")])
+def test_onnx_policy_matches_pytorch_over_a_closed_loop(exported, batch, latent):
+    """100 steps, each side feeding back its own recurrent state and action: commands within 1e-5 m/s^2, on the
+    latent mode (noise 0.5) or on samples (the runtime's seeded uniforms, drawn here in the same order)."""
     checkpoint, directory = exported
     model, actor, _ = load_latent_agent(checkpoint)
     env = _env(checkpoint, batch)
     step = PolicyStep(model, actor, env.action_low[0], env.action_high[0]).eval()
-    runtime = DeployedPolicy(directory, batch=batch)
-    quantised = DeployedPolicy(directory, batch=batch, precision="int8")
+    runtime = DeployedPolicy(directory, batch=batch, latent=latent, seed=3)
+    quantised = DeployedPolicy(directory, batch=batch, precision="int8", latent=latent, seed=3)
+    generator = np.random.default_rng(3)
     rssm = model.rssm
     deter, stoch = torch.zeros(batch, rssm.deter), torch.zeros(batch, rssm.groups * rssm.classes)
     action, is_first = torch.zeros(batch, 3), torch.ones(batch, dtype=torch.bool)
@@ -73,8 +75,12 @@ def test_onnx_policy_matches_pytorch_over_a_closed_loop(exported, batch):
         setpoint = runtime.act(obs["depth"].numpy(), odometry, target, speed)
         int8 = quantised.act(obs["depth"].numpy(), odometry, target, speed)
         int8_worst = max(int8_worst, float(np.abs(int8.acceleration - setpoint.acceleration).max()))
+        shape = (batch, rssm.groups * rssm.classes)
+        noise = generator.random(shape, dtype=np.float32) if latent == "sample" else np.full(shape, 0.5, np.float32)
         with torch.no_grad():
-            command, action, deter, stoch = step(obs["depth"], obs["proprioception"], deter, stoch, action, is_first)
+            command, action, deter, stoch = step(
+                obs["depth"], obs["proprioception"], deter, stoch, action, is_first, torch.from_numpy(noise)
+            )
         worst = max(worst, float((torch.from_numpy(setpoint.acceleration) - command).abs().max()))
         obs, _, terminated, truncated, _ = env.step(command)
         is_first = terminated | truncated
@@ -153,6 +159,8 @@ def test_runtime_refuses_bad_inputs_with_clear_messages(exported, tmp_path):
         runtime.act(depth, odometry, target, -1.0)
     with pytest.raises(PolicyInputError, match=r"hover_thrust=1.5 must lie in \(0, 1\]"):
         DeployedPolicy(directory, hover_thrust=1.5)
+    with pytest.raises(PolicyInputError, match="latent='median' must be one of mode, sample"):
+        DeployedPolicy(directory, latent="median")
     with pytest.raises(PolicyInputError, match="precision='float16' is not in this export"):
         DeployedPolicy(directory, precision="float16")
     with pytest.raises(FileNotFoundError, match=r"policy\.json is missing"):

@@ -10,7 +10,9 @@ from hypothesis import strategies as st
 
 from mad.models.distributions import (
     TwoHot,
+    categorical_from_noise,
     categorical_kl,
+    categorical_mode,
     categorical_sample,
     free_bits_kl,
     symexp,
@@ -79,3 +81,14 @@ def test_kl_and_free_bits():
     assert clipped.tolist() == [1.0, 2.5]
     clipped.sum().backward()
     assert values.grad.tolist() == [0.0, 1.0]
+
+
+def test_gumbel_max_draws_follow_the_unimix_probabilities_and_a_constant_gives_the_mode():
+    g = torch.Generator().manual_seed(0)
+    logits = torch.randn(3, 5, generator=g) * 2
+    constant = categorical_from_noise(logits, 0.01, torch.full((3, 5), 0.5))
+    assert torch.equal(constant, categorical_mode(logits))
+    draws = 20000
+    noise = torch.rand(draws, 3, 5, generator=g)
+    frequency = categorical_from_noise(logits.expand(draws, 3, 5), 0.01, noise).mean(0)
+    assert torch.allclose(frequency, unimix_probs(logits, 0.01), atol=0.015)

@@ -304,3 +304,14 @@ def test_open_loop_term_adds_to_the_loss_with_its_weight():
     (off, off_metrics), (on, on_metrics) = totals[0.0], totals[2.0]
     assert "loss/open_loop" not in off_metrics and on_metrics["loss/open_loop"] > 0
     assert torch.allclose(on, off + 2.0 * on_metrics["loss/open_loop"], rtol=1e-5)
+
+
+def test_posterior_step_with_constant_noise_is_the_mode():
+    model = WorldModel(TINY, SPACES)
+    batch = _batch()
+    embed = model.encode(batch["depth"][:, 0], batch["proprioception"][:, 0])
+    state, action = model.rssm.initial(2, "cpu"), batch["action"][:, 0]
+    first = torch.ones(2, dtype=torch.bool)
+    mode = model.rssm.posterior_step(state, action, embed, first, sample=False)
+    constant = model.rssm.posterior_step(state, action, embed, first, noise=torch.full((2, 4, 4), 0.5))
+    assert torch.equal(mode.stoch, constant.stoch) and torch.equal(mode.deter, constant.deter)
