@@ -65,9 +65,11 @@ def test_frozen_transfer_from_a_world_model_checkpoint(tmp_path):
     trainer.train(progress=False)
     assert trainer.mad.updates == 0 and not trainer.mad.trainable
     assert all(torch.equal(v, trainer.mad.model.state_dict()[k]) for k, v in before.items())
-    other = load_config(MADPPOTrainConfig, "mad-ppo/tiny", [f"mad.checkpoint={checkpoint}", "env.camera.width=16"])
-    with pytest.raises(ValueError, match="was built for"):
-        MADPPOTrainer(other, tmp_path / "other")
+    for change in ("env.camera.width=16", "env.camera.mount_pitch_deg=10", "env.grid.x_range=[-4.0,4.0]"):
+        # an image of another size, another camera mount, the same grid shape placed elsewhere around the drone
+        other = load_config(MADPPOTrainConfig, "mad-ppo/tiny", [f"mad.checkpoint={checkpoint}", change])
+        with pytest.raises(ValueError, match="was built for"):
+            MADPPOTrainer(other, tmp_path / "other")
 
 
 def test_online_mad_needs_grid_maps():
