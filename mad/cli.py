@@ -286,7 +286,7 @@ def _add_scene_arguments(p: argparse.ArgumentParser) -> None:
 
 def eval_env_config(env, args: argparse.Namespace):
     """The run's env config ``env`` with the scene, sparsity, side margin, speed, success rule and seed asked for
-    (no grid maps: agents act on depth and proprioception; no gradients through the simulator)."""
+    (no grid maps: agents act on depth and proprioception; no gradients through the simulator; no curriculum)."""
     import dataclasses
 
     scene = env.scene
@@ -298,9 +298,12 @@ def eval_env_config(env, args: argparse.Namespace):
         scene = dataclasses.replace(scene, side_margin=args.side_margin)
     max_speed = env.max_speed if args.max_speed is None else (args.max_speed, args.max_speed)
     rule = env.success_rule if args.success_rule is None else args.success_rule
+    from mad.envs.curriculum import CurriculumConfig
+
     return dataclasses.replace(
-        env, scene=scene, max_speed=max_speed, success_rule=rule, seed=args.seed, grid_maps=False, differentiable=False
-    )
+        env, scene=scene, max_speed=max_speed, success_rule=rule, seed=args.seed, grid_maps=False, differentiable=False,
+        curriculum=CurriculumConfig(),
+    )  # fmt: skip
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:

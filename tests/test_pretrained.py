@@ -38,3 +38,32 @@ def test_shipped_agent_evaluates_on_sampled_latents_reproducibly():
     assert json.dumps(evaluate_policy(env, mode_policy, episodes=3)) != json.dumps(first)
     with pytest.raises(ConfigError, match="latent"):
         load_agent(PRETRAINED, latent="median")
+
+
+WORLD_MODEL = PRETRAINED.with_name("mad-wm-cpu.pt")
+TARGET_WORLD_MODEL = PRETRAINED.with_name("mad-wm-cpu-target.pt")
+
+
+def test_shipped_world_models_load_where_the_learners_take_them():
+    """``mad-wm-cpu.pt`` (task-agnostic) loads frozen as MAD-PPO's ``mad.checkpoint``; ``mad-wm-cpu-target.pt``
+    (the target velocity in its input, a reward head) starts a MAD-Dreamer ``cpu`` run through ``init_from``."""
+    from mad.algos.dreamer_trainer import DreamerTrainConfig
+    from mad.algos.features import load_frozen_world_model
+    from mad.algos.mad_on_policy import MADPPOTrainConfig
+    from mad.algos.world_model_trainer import env_spaces, initialise_world_model
+    from mad.config import load_config
+    from mad.models.world_model import WorldModel
+
+    for path in (WORLD_MODEL, TARGET_WORLD_MODEL):
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+        assert payload["kind"] == "world_model" and payload["slim"] and path.stat().st_size < 10 * 2**20
+    ppo = load_config(MADPPOTrainConfig, "mad-ppo/cpu", [f"mad.checkpoint={WORLD_MODEL}"])
+    frozen = load_frozen_world_model(ppo.mad.checkpoint, env_spaces(ppo.env), torch.device("cpu"))
+    assert frozen.cfg.task_agnostic and frozen.reward_head is None
+    assert not any(p.requires_grad for p in frozen.parameters())
+    dreamer = load_config(DreamerTrainConfig, "mad-dreamer/cpu", [f"init_from={TARGET_WORLD_MODEL}"])
+    model = WorldModel(dreamer.model, env_spaces(dreamer.env))
+    initialise_world_model(model, dreamer.init_from, env_spaces(dreamer.env), torch.device("cpu"))
+    assert not model.cfg.task_agnostic and model.reward_head is not None
+    saved = torch.load(TARGET_WORLD_MODEL, map_location="cpu", weights_only=True)["model"]
+    assert all(torch.equal(v, saved[k].float()) for k, v in model.state_dict().items())

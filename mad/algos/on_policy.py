@@ -112,6 +112,7 @@ class OnPolicyTrainer:
             "updates": self.updates,
             "train_seconds": self.train_seconds,
             "rng": rng_state(),
+            "curriculum": self.env.curriculum.state_dict(),
         }
 
     def save(self) -> Path:
@@ -126,6 +127,8 @@ class OnPolicyTrainer:
         self.env_steps, self.updates = int(payload["env_steps"]), int(payload["updates"])
         self.train_seconds = float(payload["train_seconds"])
         set_rng_state(payload["rng"])
+        if "curriculum" in payload:  # (runs saved before the curriculum existed have none)
+            self.env.load_curriculum(payload["curriculum"])
 
     # --------------------------------------------------------------------------------------------- training
     def train(self, progress: bool | None = None) -> dict[str, float]:

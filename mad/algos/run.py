@@ -25,6 +25,7 @@ EPISODE_KEYS = (
     "peak_speed",
     "length",
     "final_distance",
+    "difficulty",  # of the training curriculum (1: the configured task)
 )
 
 

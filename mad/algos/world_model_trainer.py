@@ -24,6 +24,7 @@ from mad.algos.collect import Collector
 from mad.algos.replay import Replay, ReplayConfig
 from mad.algos.run import CHECKPOINT, REPLAY, RunClock, prepare_run_dir, progress_postfix
 from mad.config import ConfigError, check_choice, check_range, to_dict
+from mad.envs.curriculum import CurriculumConfig
 from mad.envs.navigation import PROPRIOCEPTION_DIM, NavigationConfig, NavigationEnv
 from mad.envs.policies import POLICIES, Policy, make_policy
 from mad.models.reconstruction import score_world_model
@@ -114,7 +115,8 @@ def evaluation_set(cfg: WorldModelTrainConfig) -> dict[str, torch.Tensor]:
     """Held-out sequences [eval_envs, L] (see :func:`~mad.models.reconstruction.score_world_model`):
     ``eval_envs`` envs (seed ``seed + 1000``) flown by the behaviour policy (``wander`` when the behaviour is a
     learning agent, so that scores stay comparable as it changes) for ``eval_steps`` steps from their reset."""
-    env = NavigationEnv(dataclasses.replace(cfg.env, n_envs=cfg.eval_envs, seed=cfg.seed + 1000))
+    env_cfg = dataclasses.replace(cfg.env, n_envs=cfg.eval_envs, seed=cfg.seed + 1000, curriculum=CurriculumConfig())
+    env = NavigationEnv(env_cfg)
     spaces = env_spaces(env.cfg)
     replay = build_replay(cfg.eval_envs * (2 * cfg.eval_steps + 2), env, spaces)
     behaviour = cfg.behaviour if cfg.behaviour in POLICIES else "wander"
@@ -248,6 +250,7 @@ class WorldModelTrainer:
             "train_seconds": self.train_seconds,
             "rng": rng_state(),
             "generator": self.generator.get_state(),
+            "curriculum": self.env.curriculum.state_dict(),
         }
 
     def save(self) -> Path:
@@ -262,6 +265,8 @@ class WorldModelTrainer:
         self.env_steps, self.updates = int(payload["env_steps"]), int(payload["updates"])
         self.train_seconds = float(payload["train_seconds"])
         set_rng_state(payload["rng"])
+        if "curriculum" in payload:  # (runs saved before the curriculum existed have none)
+            self.env.load_curriculum(payload["curriculum"])
         self.generator.set_state(payload["generator"])
         replay_path = self.run_dir / REPLAY
         if replay_path.is_file():

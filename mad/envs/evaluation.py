@@ -14,6 +14,7 @@ from collections.abc import Callable
 import torch
 from tqdm import tqdm
 
+from mad.envs.curriculum import CurriculumConfig
 from mad.envs.navigation import NavigationConfig, NavigationEnv
 from mad.envs.policies import Policy
 
@@ -33,12 +34,14 @@ def evaluate_policy(
     the largest over all episodes, mean of the per-episode peaks as ``peak_speed_mean``), path length (m),
     distance to the target when the episode ended (m) and episode time (s) over all episodes, and completion time
     (s; the first arrival at the target) of the successful ones (NaN if none). The same config, seed and policy
-    give the same scores: the global torch RNG is seeded for the duration."""
+    give the same scores: the global torch RNG is seeded for the duration. A training curriculum is off: the
+    episodes are the configured task's."""
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
         raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
     with torch.random.fork_rng(devices=[]):  # the policy's own draws (e.g. sampled latents) are seeded too
         torch.manual_seed(env_cfg.seed)
-        return _evaluate(NavigationEnv(dataclasses.replace(env_cfg, n_envs=episodes)), policy, episodes, progress)
+        env = NavigationEnv(dataclasses.replace(env_cfg, n_envs=episodes, curriculum=CurriculumConfig()))
+        return _evaluate(env, policy, episodes, progress)
 
 
 def _evaluate(env: NavigationEnv, policy: Callable[[NavigationEnv], Policy], episodes: int, progress: bool | None):

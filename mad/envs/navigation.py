@@ -29,6 +29,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from mad.config import ConfigError, check_choice, check_interval, check_range
+from mad.envs.curriculum import Curriculum, CurriculumConfig
 from mad.sim import dynamics, tensors
 from mad.sim.camera import Camera, CameraConfig
 from mad.sim.dynamics import DynamicsConfig, DynamicsParams, QuadState
@@ -90,6 +91,7 @@ class NavigationConfig:
     grid_maps: bool = False  # add robocentric "occupancy" and "visibility" maps [n, V] bool to the observation
     grid: GridConfig = field(default_factory=GridConfig)
     reference_maps: bool = False  # also "fusion" / "fusion_no_ground" (mad.sim.fusion): classical occupancy references
+    curriculum: CurriculumConfig = field(default_factory=CurriculumConfig)  # training only (mad.envs.curriculum)
 
     def __post_init__(self) -> None:
         check_range("env.n_envs", self.n_envs, 1, 1 << 22)
@@ -258,6 +260,7 @@ class NavigationEnv:
         self._transition = compiled(transition)
         self._state_observation = compiled(state_observation)
         n = self.n_envs
+        self.curriculum = Curriculum(cfg.curriculum)
         self._pool: EpisodeSpec | None = None  # pre-sampled episodes, drawn in order by resets
         self._pool_next = 0
         spec = self._draw_episodes(n)
@@ -404,6 +407,8 @@ class NavigationEnv:
             info["final_observation"] = obs
         else:
             info["episode"] = self._episode_record(done_ids, success, collided, time_out, outside)
+            if self.curriculum.record(success[done_ids]):
+                self._pool = None  # the next episodes at the new difficulty
             n = self.n_envs
             spec = self._draw_episodes(done_ids.numel())
             fresh = self._start_state(spec)
@@ -444,6 +449,7 @@ class NavigationEnv:
             "peak_speed": self.peak_speed[ids].clone(),
             "mean_speed": self.speed_sum[ids] / steps.float(),
             "max_speed": self.max_speed[ids].clone(),
+            "difficulty": torch.full(ids.shape, self.curriculum.difficulty, device=self.device),
         }
 
     def _sample_episodes(self, n: int) -> EpisodeSpec:
@@ -453,9 +459,19 @@ class NavigationEnv:
             mount = torch.eye(3, device=self.device).expand(n, 3, 3).clone()
         else:
             mount = self.camera.sample_mount(n, self.generator)
-        low, high = self.cfg.max_speed
+        low, high = (self.curriculum.speed_scale * v for v in self.cfg.max_speed)
         max_speed = low + (high - low) * torch.rand(n, generator=self.generator, device=self.device)
+        keep = self.curriculum.obstacle_fraction
+        if keep < 1.0:  # the curriculum's thinner scenes: each obstacle kept with probability ``keep``
+            for family in scene.families:
+                family.mask &= torch.rand(family.mask.shape, generator=self.generator, device=self.device) < keep
         return EpisodeSpec(scene, params, mount, max_speed)
+
+    def load_curriculum(self, state: dict) -> None:
+        """Continue a curriculum (``Curriculum.state_dict`` of a saved run): the episodes not yet started are
+        sampled again at its difficulty."""
+        self.curriculum.load_state_dict(state)
+        self._pool = None
 
     def _draw_episodes(self, n: int) -> EpisodeSpec:
         """The next ``n`` episodes of a pool sampled ``n_envs`` at a time: resets of a few envs per step cost a
