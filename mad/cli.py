@@ -414,11 +414,14 @@ def _cmd_eval_wm(args: argparse.Namespace) -> int:
     from mad.algos.checkpoints import load_world_model
     from mad.algos.world_model_trainer import held_out_set
     from mad.models.reconstruction import score_world_model
+    from mad.utils.checkpoint import load_checkpoint
 
     model, cfg = load_world_model(args.checkpoint)
+    payload = load_checkpoint(args.checkpoint)
+    progress = {key: payload[key] for key in ("env_steps", "updates", "train_seconds") if key in payload}
     sequences = held_out_set(cfg, args.envs, args.steps, args.scene)
     scores = score_world_model(model, sequences, cfg.context, cfg.horizon)
-    text = _json({"checkpoint": args.checkpoint, "scene": args.scene or cfg.env.scene.kind, **scores})
+    text = _json({"checkpoint": args.checkpoint, "scene": args.scene or cfg.env.scene.kind, **progress, **scores})
     print(text)
     if args.out:
         Path(args.out).write_text(text + "\n")

@@ -112,6 +112,7 @@ def test_cli_train_eval_and_picture(tmp_path, capsys):
     lines = [json.loads(line) for line in capsys.readouterr().out.splitlines() if line.startswith("{")]
     scores = lines[-1]
     assert {"posterior", "prior"} <= set(scores) and len(scores["prior"]) == 16
+    assert scores["updates"] > 0 and scores["env_steps"] > 0  # where in its training the model was scored
     assert "baseline/all_free_occupancy_f1" in scores["posterior"]
     references = scores["reference_occupancy_f1_by_level"]  # the classical references, per level (mad.sim.fusion)
     assert set(references) == {"fusion", "fusion_no_ground", "last_frame"}

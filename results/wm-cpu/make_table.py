@@ -1,0 +1,57 @@
+"""Per-level occupancy F1 tables of the world models in this folder (Markdown), from their `mad eval-wm` JSON.
+
+    python results/wm-cpu/make_table.py        # prints the tables of README.md
+
+Each ``<model>-<scene>.json`` is one model scored on one scene's held-out flights; the references (classical
+fusion with and without the ground plane, the previous step's true map as the ceiling) come from the same file.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+MODELS = {  # file prefix -> row label
+    "agnostic-1h": "task-agnostic, 1 h",
+    "agnostic-final": "task-agnostic (shipped: `pretrained/mad-wm-cpu.pt`)",
+    "target-final": "target velocity (shipped: `pretrained/mad-wm-cpu-target.pt`)",
+    "lifted-final": "task-agnostic, lifted encoder",
+}
+REFERENCES = {"fusion": "fusion reference", "fusion_no_ground": "fusion without ground", "last_frame": "ceiling"}
+
+
+def _row(label: str, overall: float, levels: list[float]) -> str:
+    return f"| {label} | **{overall:.3f}** | " + " | ".join(f"{v:.2f}" for v in levels) + " |"
+
+
+def table(scene: str) -> str:
+    rows, reference = [], None
+    for prefix, label in MODELS.items():
+        path = HERE / f"{prefix}-{scene}.json"
+        if not path.is_file():
+            continue
+        scores = json.loads(path.read_text())
+        posterior = scores["posterior"]
+        steps = scores.get("updates")
+        rows.append(_row(label + (f" ({steps} updates)" if steps else ""), posterior["occupancy_f1"],
+                         scores["posterior_occupancy_f1_by_level"]))  # fmt: skip
+        reference = reference or scores
+    if reference is None:
+        return ""
+    posterior = reference["posterior"]
+    overall = {
+        "fusion": posterior["reference/fusion_f1"],
+        "fusion_no_ground": posterior["reference/fusion_no_ground_f1"],
+        "last_frame": posterior["baseline/last_frame_occupancy_f1"],
+    }
+    for name, label in REFERENCES.items():
+        rows.append(_row(label, overall[name], reference["reference_occupancy_f1_by_level"][name]))
+    levels = len(reference["posterior_occupancy_f1_by_level"])
+    header = "| " + scene + " | overall | " + " | ".join(f"L{z}" for z in range(levels)) + " |"
+    return "\n".join([header, "|---|---:|" + "---:|" * levels, *rows])
+
+
+if __name__ == "__main__":
+    for scene in ("cluttered", "forest"):
+        print(table(scene) + "\n")
