@@ -82,6 +82,7 @@ class WorldModelConfig:
     embed: int = 256  # depth feature size
     sensory_embed: int = 64
     encoder: str = "cnn"  # depth encoder: "cnn" on the image (DreamerV3), or "lifted" into the grid first
+    precision: str = "float32"  # "bfloat16": the loss's forward passes under autocast (DreamerV3's compute dtype)
     unimix: float = 0.01
     reward_bins: int = 255
     kl_dynamics: float = 0.5
@@ -104,6 +105,7 @@ class WorldModelConfig:
         check_choice("model.depth_decoder", self.depth_decoder, ("off", "detached"))
         check_choice("model.grid_head", self.grid_head, ("dense", "conv"))
         check_choice("model.encoder", self.encoder, ("cnn", "lifted"))
+        check_choice("model.precision", self.precision, ("float32", "bfloat16"))
         for name in (
             "deter", "groups", "classes", "units", "grid_units", "grid_channels", "cnn_channels", "embed",
             "sensory_embed",
@@ -254,8 +256,11 @@ class WorldModel(nn.Module):
 
         Returns (total loss, every term and KL value averaged over batch and time, posteriors)."""
         cfg = self.cfg
-        posterior, prior = self.observe(batch)
-        out = self.heads(posterior.feature)
+        with torch.autocast(batch["depth"].device.type, torch.bfloat16, enabled=cfg.precision == "bfloat16"):
+            posterior, prior = self.observe(batch)
+            out = self.heads(posterior.feature)
+        posterior, prior = _float(posterior), _float(prior)  # the loss terms in float32
+        out = {name: value.float() for name, value in out.items()}
         dtype = posterior.deter.dtype
         terms: dict[str, Tensor] = {}
         if "occupancy" in out:
@@ -361,3 +366,7 @@ def lifted_encoder(spaces: Spaces, channels: int, stages: int, out: int) -> Lift
         camera.pixel_directions, camera.mount_offset, mount, spaces.max_range, spaces.grid_low, spaces.voxel_size,
         spaces.grid_shape, channels, stages, out,
     )  # fmt: skip
+
+
+def _float(state: State) -> State:
+    return State(state.deter.float(), state.stoch.float(), state.logits.float())

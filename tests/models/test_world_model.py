@@ -315,3 +315,23 @@ def test_posterior_step_with_constant_noise_is_the_mode():
     mode = model.rssm.posterior_step(state, action, embed, first, sample=False)
     constant = model.rssm.posterior_step(state, action, embed, first, noise=torch.full((2, 4, 4), 0.5))
     assert torch.equal(mode.stoch, constant.stoch) and torch.equal(mode.deter, constant.deter)
+
+
+def test_bfloat16_forward_passes_keep_the_loss_and_its_gradients():
+    """``model.precision=bfloat16`` runs the forward passes under autocast, the loss terms in float32: the loss of
+    the same weights and batch agrees to bfloat16 rounding, and every parameter still gets a finite gradient."""
+    torch.manual_seed(0)
+    model = WorldModel(dataclasses.replace(TINY, grid_head="conv"), SPACES)
+    batch = _batch()
+    torch.manual_seed(1)
+    reference = model.loss(batch)[0]
+    model.cfg = dataclasses.replace(model.cfg, precision="bfloat16")
+    torch.manual_seed(1)
+    loss, _, posterior = model.loss(batch)
+    assert loss.dtype == posterior.deter.dtype == torch.float32
+    assert torch.isclose(loss, reference, rtol=2e-2)
+    loss.backward()
+    grads = [p.grad for p in model.parameters() if p.requires_grad]
+    assert all(g is not None and torch.isfinite(g).all() for g in grads)
+    with pytest.raises(ConfigError, match=r"model\.precision"):
+        WorldModelConfig(precision="float16")
