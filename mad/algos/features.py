@@ -23,6 +23,7 @@ from mad.algos.replay import ReplayConfig
 from mad.algos.world_model_trainer import (
     build_replay,
     env_spaces,
+    initialise_world_model,
     updates_due,
     world_model_checkpoint,
     world_model_step,
@@ -36,6 +37,7 @@ from mad.models.world_model import TARGET_VELOCITY, Spaces, WorldModel, WorldMod
 @dataclass
 class MADFeaturesConfig:
     checkpoint: str = ""  # a world-model checkpoint to use frozen (transfer); empty: train MAD online alongside
+    init_from: str = ""  # train MAD online from this checkpoint's weights (fine-tuning; the same architecture)
     model: WorldModelConfig = field(default_factory=lambda: WorldModelConfig(task_agnostic=True))
     replay: ReplayConfig = field(default_factory=lambda: ReplayConfig(capacity=100_000))
     prefill: int = 5_000  # env steps collected before the first world-model update
@@ -48,6 +50,10 @@ class MADFeaturesConfig:
         check_range("mad.batch_size", self.batch_size, 1, 1 << 16)
         check_range("mad.sequence_length", self.sequence_length, 2, 1 << 16)
         check_range("mad.replay_ratio", self.replay_ratio, 0.0, 1e6)
+        if self.checkpoint and self.init_from:
+            raise ConfigError(
+                "mad.checkpoint (frozen) and mad.init_from (fine-tuned) exclude each other; set one of them"
+            )
         if not self.checkpoint and not self.model.task_agnostic:
             raise ConfigError("mad.model.task_agnostic must be true: MAD-PPO / MAD-SHAC train MAD without rewards")
 
@@ -71,6 +77,8 @@ class MADFeatures:
         self.trainable = not cfg.checkpoint
         if self.trainable:
             self.model = WorldModel(cfg.model, spaces).to(env.device)
+            if cfg.init_from:  # (a resumed run then loads its own weights over these)
+                initialise_world_model(self.model, cfg.init_from, spaces, env.device, "mad.init_from")
             self.optimizer = torch.optim.Adam(self.model.parameters(), lr=cfg.model.lr, eps=cfg.model.eps)
             self.replay = build_replay(cfg.replay.capacity, env, spaces)
             self.writer = ReplayWriter(env, self.replay)

@@ -153,10 +153,12 @@ def world_model_checkpoint(path: str, spaces: Spaces, device: torch.device, fiel
     return payload
 
 
-def initialise_world_model(model: WorldModel, path: str, spaces: Spaces, device: torch.device) -> None:
+def initialise_world_model(
+    model: WorldModel, path: str, spaces: Spaces, device: torch.device, field: str = "init_from"
+) -> None:
     """Load the world-model weights of the checkpoint ``path`` into ``model``: the same spaces and architecture
-    (loss weights and learning rates may differ); a clear error otherwise."""
-    payload = world_model_checkpoint(path, spaces, device, "init_from")
+    (loss weights and learning rates may differ); a clear error naming the config ``field`` otherwise."""
+    payload = world_model_checkpoint(path, spaces, device, field)
     mine = model.state_dict()
     theirs = payload["model"]
     different = sorted(
@@ -170,7 +172,7 @@ def initialise_world_model(model: WorldModel, path: str, spaces: Spaces, device:
             if saved_cfg[k] != getattr(model.cfg, k, None)
         ]
         raise ConfigError(
-            f"init_from={path!r}: the architectures differ ({len(different)} tensors, e.g. {different[0]}); its "
+            f"{field}={path!r}: the architectures differ ({len(different)} tensors, e.g. {different[0]}); its "
             f"model config: {', '.join(fields) or 'equal'}"
         )
     model.load_state_dict(theirs)

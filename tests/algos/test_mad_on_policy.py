@@ -139,3 +139,26 @@ def test_mad_ppo_learns_to_approach_a_near_target_on_a_frozen_mad(
     assert after["final_distance"] < 0.4 * before["final_distance"], (before, after)
     assert after["reward_per_step"] > before["reward_per_step"] + 0.03, (before, after)
     assert after["collision_rate"] + after["out_of_arena_rate"] <= 0.125, after
+
+
+def test_fine_tuning_starts_from_a_world_model_checkpoint(tmp_path):
+    """``mad.init_from``: MAD starts from the checkpoint's weights and trains on (the maps are needed again);
+    with ``mad.checkpoint`` too, or another architecture, the run is refused naming the field."""
+    wm = WorldModelTrainer(
+        load_config(WorldModelTrainConfig, "wm/tiny", ["env_steps=240", "model.task_agnostic=true"]), tmp_path / "wm"
+    )
+    wm.train(progress=False)
+    checkpoint = str(tmp_path / "wm" / CHECKPOINT)
+    saved = {k: v.clone() for k, v in wm.model.state_dict().items()}
+    cfg = load_config(MADPPOTrainConfig, "mad-ppo/tiny", ["env_steps=512", f"mad.init_from={checkpoint}"])
+    trainer = MADPPOTrainer(cfg, tmp_path / "run")
+    assert trainer.mad.trainable
+    assert all(torch.equal(v, saved[k]) for k, v in trainer.mad.model.state_dict().items())
+    trainer.train(progress=False)
+    assert trainer.mad.updates > 0
+    assert any(not torch.equal(v, saved[k]) for k, v in trainer.mad.model.state_dict().items())
+    with pytest.raises(ConfigError, match="exclude each other"):
+        load_config(MADPPOTrainConfig, "mad-ppo/tiny", [f"mad.init_from={checkpoint}", f"mad.checkpoint={checkpoint}"])
+    other = load_config(MADPPOTrainConfig, "mad-ppo/tiny", [f"mad.init_from={checkpoint}", "mad.model.deter=32"])
+    with pytest.raises(ConfigError, match=r"mad\.init_from=.*architectures differ"):
+        MADPPOTrainer(other, tmp_path / "other")
