@@ -31,7 +31,7 @@ from torch import Tensor, nn
 
 from mad.algos.checkpoints import CONFIGS, load_latent_agent
 from mad.algos.latent_policy import LatentActor
-from mad.config import ConfigError, to_dict
+from mad.config import to_dict
 from mad.deploy.runtime import SCHEMA
 from mad.envs.navigation import PROPRIOCEPTION_DIM, NavigationConfig
 from mad.models.rssm import State
@@ -181,11 +181,6 @@ def export_agent(
 ) -> Path:
     """:func:`export_policy` for a world model and actor in memory, built for envs of ``env``; ``source`` goes to
     the manifest (where the weights came from)."""
-    if model.cfg.encoder != "cnn":
-        raise ConfigError(
-            f"model.encoder={model.cfg.encoder!r}: only agents on the CNN depth encoder export to ONNX (the lifted "
-            "encoder's scatter into the grid has no ONNX operator here)"
-        )
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     rssm, spaces = model.rssm, model.spaces

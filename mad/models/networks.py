@@ -209,14 +209,14 @@ class LiftedDepthEncoder(nn.Module):
     def lift(self, depth: Tensor, up: Tensor) -> Tensor:
         """The plan-view image [N, 5 Z, X, Y] of the frames ``depth`` [N, H, W] seen at attitude ``up`` [N, 3]:
         channels (feature, level), features log1p hit count, log1p free-sample count, mean hit offset from the
-        voxel centre in voxels along x, y, z (numba on CPU, :meth:`lift_sums` elsewhere)."""
+        voxel centre in voxels along x, y, z (numba on CPU, :meth:`lift_sums` elsewhere and when traced for export)."""
         n = depth.shape[0]
         heading = torch.tensor([1.0, 0.0], device=up.device).expand(n, 2)
         body = body_rotation(up.float(), heading)  # [N, 3, 3] local_from_body (the heading is local x)
         camera = body @ self.mount_rotation  # local_from_camera
         origin = body @ self.mount_offset  # [N, 3]
         depth = depth.reshape(n, -1)
-        if depth.device.type == "cpu":
+        if depth.device.type == "cpu" and not torch.compiler.is_compiling():  # (tracing, e.g. ONNX export: torch)
             from mad.models.lift_cpu import lift_image
 
             geometry = (self.max_range, self.grid_low, self.voxel_size, self.grid_shape)
@@ -249,7 +249,8 @@ class LiftedDepthEncoder(nn.Module):
         ones = torch.ones(free_voxel.numel() + hit_voxel.numel(), device=depth.device)
         index = torch.cat([free_voxel, hit_voxel, *(hit_voxel + (2 + axis) * volume for axis in range(3))])
         weight = torch.cat([ones, *offset.unbind(-1)])
-        return torch.bincount(index, weight, minlength=n * 5 * volume).float().view(n, 5, x, y, z)
+        sums = torch.zeros(n * 5 * volume, device=depth.device).scatter_add_(0, index, weight)
+        return sums.view(n, 5, x, y, z)
 
     def forward(self, depth: Tensor, up: Tensor) -> Tensor:
         lead = depth.shape[:-2]

@@ -216,3 +216,31 @@ def test_export_and_fly_from_the_command_line(exported, tmp_path, capsys):
     assert flown["success_rule"] == evaluated["success_rule"] == "hold"
     for key in ("success_rate", "collision_rate", "time_out_rate", "out_of_arena_rate"):
         assert flown[key] == evaluated[key], key
+
+
+def test_an_agent_on_the_lifted_encoder_exports(tmp_path):
+    """``model.encoder=lifted``: the export traces the torch lift (a scatter-add into the grid), and the graph
+    flies like the PyTorch step, which lifts with the numba kernel."""
+    checkpoint = _train("mad-dreamer", tmp_path / "run", ["env_steps=240", "prefill=200", "model.encoder=lifted"])
+    export_policy(checkpoint, tmp_path / "policy")
+    model, actor, _ = load_latent_agent(checkpoint)
+    assert model.cfg.encoder == "lifted"
+    env = _env(checkpoint, 3)
+    step = PolicyStep(model, actor, env.action_low[0], env.action_high[0]).eval()
+    runtime = DeployedPolicy(tmp_path / "policy", batch=3)
+    rssm = model.rssm
+    deter, stoch = torch.zeros(3, rssm.deter), torch.zeros(3, rssm.groups * rssm.classes)
+    action, is_first = torch.zeros(3, 3), torch.ones(3, dtype=torch.bool)
+    noise = torch.full((3, rssm.groups * rssm.classes), 0.5)
+    obs, worst = env.reset(), 0.0
+    for _ in range(30):
+        runtime.reset(starting=is_first.numpy())
+        setpoint = runtime.act(obs["depth"].numpy(), odometry_of(env), env.scene.target.numpy(), env.max_speed.numpy())
+        with torch.no_grad():
+            command, action, deter, stoch = step(
+                obs["depth"], obs["proprioception"], deter, stoch, action, is_first, noise
+            )
+        worst = max(worst, float((torch.from_numpy(setpoint.acceleration) - command).abs().max()))
+        obs, _, terminated, truncated, _ = env.step(command)
+        is_first = terminated | truncated
+    assert worst <= 1e-4, worst
