@@ -43,7 +43,9 @@ from mad.sim.visibility_history import make_history
 PROPRIOCEPTION_DIM = 9
 PRIVILEGED_HEIGHT = 13  # index of the height above the ground in the privileged state
 SUCCESS_RULES = ("arrival", "hold")
-REWARD_TERMS = ("survival", "collision", "velocity", "position", "height", "approach", "avoid", "jerk", "exit")
+REWARD_TERMS = (
+    "survival", "collision", "velocity", "position", "height", "approach", "avoid", "jerk", "exit", "progress",
+)  # fmt: skip
 
 
 @dataclass
@@ -53,6 +55,11 @@ class RewardConfig:
     ``exit`` is not in the paper: the weight of -1 on a step that leaves the arena without colliding. The paper does
     not say what leaving costs; at the default 0 an exit only ends the flight. At 5 the ``cpu`` Dreamers stopped
     leaving the margin-free arena sideways and hovered instead (docs/agents.md).
+
+    ``progress`` is not in the paper either (default 0): the weight of the speed toward the target, ``v . (target -
+    p) / |target - p|`` (m/s), the rate at which the distance to the target shrinks (so its sum over a flight is the
+    distance covered toward the target, a potential-based shaping). Why: under the paper's weights a hover earns
+    about +0.26 per step, and a flight toward the target must beat that before it pays.
     """
 
     survival: float = 0.3
@@ -64,6 +71,7 @@ class RewardConfig:
     avoid: float = 0.3
     jerk: float = 0.005
     exit: float = 0.0
+    progress: float = 0.0
 
     def __post_init__(self) -> None:
         for name in REWARD_TERMS:
@@ -141,7 +149,7 @@ def navigation_reward(
     max_speed: Tensor,
     weights: RewardConfig,
 ) -> tuple[Tensor, dict[str, Tensor]]:
-    """Paper eq. (3)-(6), plus the exit term, for the transition that ended in ``state`` (``collided`` and
+    """Paper eq. (3)-(6), plus the exit and progress terms, for the transition that ended in ``state`` (``collided`` and
     ``outside`` the arena [n] bool); returns (total [n], unweighted terms)."""
     p, v = state.position, state.velocity
     target = scene.target
@@ -155,6 +163,7 @@ def navigation_reward(
         "position": torch.exp(-safe_norm(p - target)),
         "height": torch.exp(-(p[:, 2] - target[:, 2]).abs()),
         "jerk": -((command - previous_thrust) ** 2).sum(-1),
+        "progress": (v * (target - p)).sum(-1) / safe_norm(target - p),
     }
     terms["approach"], terms["avoid"] = approach_avoid(p, v, scene)
     total = terms["survival"] + sum(getattr(weights, name) * terms[name] for name in REWARD_TERMS[1:])

@@ -138,3 +138,4 @@ time_limit_minutes: 0.0
 log_every: 50
 save_replay: true
 tensorboard: true
+init_from: ''

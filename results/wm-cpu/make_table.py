@@ -13,10 +13,11 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 MODELS = {  # file prefix -> row label
-    "agnostic-1h": "task-agnostic, 1 h",
-    "agnostic-final": "task-agnostic (shipped: `pretrained/mad-wm-cpu.pt`)",
-    "target-final": "target velocity (shipped: `pretrained/mad-wm-cpu-target.pt`)",
+    "agnostic-1h": "task-agnostic, CNN encoder, 1 h",
+    "agnostic-final": "task-agnostic, CNN encoder",
     "lifted-final": "task-agnostic, lifted encoder",
+    "target-final": "target velocity, CNN encoder",
+    "lifted-target-final": "target velocity, lifted encoder",
 }
 REFERENCES = {"fusion": "fusion reference", "fusion_no_ground": "fusion without ground", "last_frame": "ceiling"}
 
@@ -33,9 +34,9 @@ def table(scene: str) -> str:
             continue
         scores = json.loads(path.read_text())
         posterior = scores["posterior"]
-        steps = scores.get("updates")
-        rows.append(_row(label + (f" ({steps} updates)" if steps else ""), posterior["occupancy_f1"],
-                         scores["posterior_occupancy_f1_by_level"]))  # fmt: skip
+        if "updates" in scores:
+            label += f" ({scores['updates']:,} updates, {scores['train_seconds'] / 60:.0f} min)"
+        rows.append(_row(label, posterior["occupancy_f1"], scores["posterior_occupancy_f1_by_level"]))
         reference = reference or scores
     if reference is None:
         return ""

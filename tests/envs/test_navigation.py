@@ -123,6 +123,7 @@ def reference_terms(p, v, prev, cmd, collided, target, vmax, spheres):
         "approach": best[0],
         "avoid": best[1],
         "exit": 0.0,  # every case lies inside the +-50 m arena
+        "progress": _dot(v, _sub(target, p)) / _norm(_sub(target, p)),
     }
 
 
@@ -603,3 +604,25 @@ def test_non_differentiable_mode_has_no_graph():
     action = torch.zeros(2, 3, requires_grad=True)
     obs, reward, _, _, _ = env.step(action + torch.tensor([0.0, 0.0, 9.81]))
     assert not reward.requires_grad and not obs["proprioception"].requires_grad
+
+
+def test_progress_term_sums_to_the_distance_covered_toward_the_target():
+    """Flying at constant velocity past the target's side: the progress rate times dt, summed, equals the drop in
+    the distance to the target (a potential-based shaping), and it is weighted into the total only when asked."""
+    scene = sphere_scene([], [], TARGET, 1)
+    target = torch.tensor([TARGET], dtype=F64)
+    dt, total = 0.001, 0.0
+    p, v = torch.tensor([[0.0, -3.0, 1.0]], dtype=F64), torch.tensor([[4.0, 1.0, 0.5]], dtype=F64)
+    start = (target - p).norm()
+    hover = torch.tensor([[0.0, 0.0, 9.81]], dtype=F64)
+    no = torch.zeros(1, dtype=torch.bool)
+    for _ in range(1000):
+        p = p + v * dt
+        state = QuadState(p, v, hover, torch.tensor([[1.0, 0.0]], dtype=F64))
+        _, terms = navigation_reward(state, hover, hover, no, no, scene, torch.tensor([5.0], dtype=F64), RewardConfig())
+        total += terms["progress"].item() * dt
+    assert total == pytest.approx((start - (target - p).norm()).item(), rel=1e-3)
+    weighted, _ = navigation_reward(state, hover, hover, no, no, scene, torch.tensor([5.0], dtype=F64),
+                                    RewardConfig(progress=0.5))  # fmt: skip
+    plain, _ = navigation_reward(state, hover, hover, no, no, scene, torch.tensor([5.0], dtype=F64), RewardConfig())
+    assert (weighted - plain).item() == pytest.approx(0.5 * terms["progress"].item())
