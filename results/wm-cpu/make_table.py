@@ -15,6 +15,7 @@ HERE = Path(__file__).resolve().parent
 MODELS = {  # file prefix -> row label
     "agnostic-1h": "task-agnostic, CNN encoder, 1 h",
     "agnostic-final": "task-agnostic, CNN encoder",
+    "lifted-1h": "task-agnostic, lifted encoder, 1 h",
     "lifted-final": "task-agnostic, lifted encoder",
     "target-final": "target velocity, CNN encoder",
     "lifted-target-final": "target velocity, lifted encoder",
