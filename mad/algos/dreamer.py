@@ -58,6 +58,7 @@ class ActorCriticConfig:
     actor_gradient: str = "reinforce"  # "reinforce" (DreamerV3, the paper) or "dynamics" (backprop through the model)
     grad_clip: float = 100.0
     eps: float = 1e-5
+    precision: str = "float32"  # "bfloat16": the imagined rollouts under autocast (returns and losses in float32)
 
     def __post_init__(self) -> None:
         check_range("agent.units", self.units, 1, 1 << 16)
@@ -81,6 +82,7 @@ class ActorCriticConfig:
         check_range("agent.grad_clip", self.grad_clip, 1e-6, 1e9)
         check_range("agent.eps", self.eps, 0.0, 1.0)
         check_choice("agent.actor_gradient", self.actor_gradient, ACTOR_GRADIENTS)
+        check_choice("agent.precision", self.precision, ("float32", "bfloat16"))
 
 
 def lambda_returns(reward: Tensor, continuation: Tensor, value: Tensor, gamma: float, lam: float) -> Tensor:
@@ -224,14 +226,19 @@ class ActorCritic(nn.Module):
         own density (clipping belongs to the environment). ``differentiable``: reparameterised samples from the
         undetached states, so the states carry gradients to the actor's parameters through the dynamics."""
         state, states, actions = start, [start], []
-        for _ in range(self.cfg.horizon):
-            feature = state.feature if differentiable else state.feature.detach()
-            policy = self.actor(feature)
-            action = policy.rsample() if differentiable else policy.sample()
-            state = model.rssm.img_step(state, action.clamp(-1.0, 1.0))
-            states.append(state)
-            actions.append(action)
+        with self._autocast(start.deter):  # (agent.precision; the states and actions come back in float32)
+            for _ in range(self.cfg.horizon):
+                feature = state.feature if differentiable else state.feature.detach()
+                policy = self.actor(feature)
+                action = policy.rsample() if differentiable else policy.sample()
+                state = model.rssm.img_step(state, action.clamp(-1.0, 1.0))
+                states.append(State(state.deter.float(), state.stoch.float(), state.logits.float()))
+                actions.append(action.float())
         return stack(states), torch.stack(actions, 1)
+
+    def _autocast(self, like: Tensor):
+        """bfloat16 autocast on ``like``'s device when ``agent.precision`` asks for it (else a no-op)."""
+        return torch.autocast(like.device.type, torch.bfloat16, enabled=self.cfg.precision == "bfloat16")
 
     def update(self, model: WorldModel, start: State) -> dict[str, Tensor]:
         """One actor and one critic step on rollouts imagined from ``start`` [B]; the world model is not trained
@@ -251,9 +258,10 @@ class ActorCritic(nn.Module):
         cfg = self.cfg
         states, _ = self.imagine(model, start, differentiable=True)
         feature = states.feature  # [B, H + 1, F], differentiable in the actor's parameters
-        heads = model.decode(feature[:, 1:], ("reward", "continuation"))
+        with self._autocast(feature):  # (agent.precision: the heads' passes; their outputs in float32)
+            heads = {k: v.float() for k, v in model.decode(feature[:, 1:], ("reward", "continuation")).items()}
+            value = self.critic.value(feature).float()
         continuation = heads["continuation"].detach()
-        value = self.critic.value(feature)
         returns = lambda_returns(heads["reward"], continuation, value, cfg.gamma, cfg.lam)
         weight = _survival_weight(continuation, cfg.gamma)
         scale = self.normaliser.update(returns)

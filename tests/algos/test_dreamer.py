@@ -143,20 +143,24 @@ def test_actor_critic_solves_a_known_imagined_problem(actor_gradient, learning_s
     assert sum(returns[-20:]) / 20 > 0.5 * sum(returns[:20]) / 20  # returns are negative: |R| at least halved
 
 
-def test_dynamics_gradient_trains_the_actor_alone():
+@pytest.mark.parametrize("precision", ["float32", "bfloat16"])
+def test_dynamics_gradient_trains_the_actor_alone(precision):
     """``actor_gradient=dynamics`` differentiates the returns through the world model without training it: after
     an update the model's parameters hold no gradient and are unchanged, while the actor has moved (the reward
-    head's output layer is randomised: zero-initialised, it would pass no gradient back)."""
+    head's output layer is randomised: zero-initialised, it would pass no gradient back); under
+    ``agent.precision=bfloat16`` too, with the imagined states in float32."""
     torch.manual_seed(0)
     model = WorldModel(
         WorldModelConfig(deter=16, groups=2, classes=4, units=16, layers=1, embed=8, sensory_embed=8, cnn_channels=2)
     )
     torch.nn.init.normal_(model.reward_head[-1].weight, std=0.1)
     before = copy.deepcopy(model.state_dict())
-    cfg = ActorCriticConfig(units=16, layers=1, starts=8, horizon=4, actor_gradient="dynamics")
+    cfg = ActorCriticConfig(units=16, layers=1, starts=8, horizon=4, actor_gradient="dynamics", precision=precision)
     agent = ActorCritic(cfg, model.rssm.feature_size, 3)
     actor_before = copy.deepcopy(agent.actor.state_dict())
     start = model.rssm.img_step(model.rssm.initial(8, "cpu"), torch.rand(8, 3) * 2 - 1)
+    states, actions = agent.imagine(model, start)
+    assert states.deter.dtype == actions.dtype == torch.float32
     metrics = agent.update(model, start)
     assert all(torch.isfinite(v) for v in metrics.values())
     assert all(p.grad is None for p in model.parameters())
