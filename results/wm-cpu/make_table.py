@@ -16,8 +16,9 @@ MODELS = {  # file prefix -> row label
     "agnostic-1h": "task-agnostic, CNN encoder, 1 h",
     "agnostic-final": "task-agnostic, CNN encoder",
     "lifted-1h": "task-agnostic, lifted encoder, 1 h",
-    "lifted-final": "task-agnostic, lifted encoder",
-    "target-final": "target velocity, CNN encoder",
+    "lifted-final": "task-agnostic, lifted encoder (`pretrained/mad-wm-cpu.pt`)",
+    "lifted-pw8": "the same from 81 min with `model.occupancy_positive_weight=8`",
+    "target-final": "target velocity, CNN encoder (`pretrained/mad-wm-cpu-target.pt`)",
     "lifted-target-final": "target velocity, lifted encoder",
 }
 REFERENCES = {"fusion": "fusion reference", "fusion_no_ground": "fusion without ground", "last_frame": "ceiling"}
