@@ -232,7 +232,7 @@ class ActorCritic(nn.Module):
                 policy = self.actor(feature)
                 action = policy.rsample() if differentiable else policy.sample()
                 state = model.rssm.img_step(state, action.clamp(-1.0, 1.0))
-                states.append(State(state.deter.float(), state.stoch.float(), state.logits.float()))
+                states.append(state.float())
                 actions.append(action.float())
         return stack(states), torch.stack(actions, 1)
 

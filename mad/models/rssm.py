@@ -37,6 +37,10 @@ class State:
     def detach(self) -> State:
         return State(self.deter.detach(), self.stoch.detach(), self.logits.detach())
 
+    def float(self) -> State:
+        """The state in float32 (after a bfloat16 autocast region)."""
+        return State(self.deter.float(), self.stoch.float(), self.logits.float())
+
 
 class LayerNormGRUCell(nn.Module):
     """GRU cell with one fused linear layer and layer norm over the gates; update gate bias -1 (DreamerV3)."""

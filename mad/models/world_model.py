@@ -259,7 +259,7 @@ class WorldModel(nn.Module):
         with torch.autocast(batch["depth"].device.type, torch.bfloat16, enabled=cfg.precision == "bfloat16"):
             posterior, prior = self.observe(batch)
             out = self.heads(posterior.feature)
-        posterior, prior = _float(posterior), _float(prior)  # the loss terms in float32
+        posterior, prior = posterior.float(), prior.float()  # the loss terms in float32
         out = {name: value.float() for name, value in out.items()}
         dtype = posterior.deter.dtype
         terms: dict[str, Tensor] = {}
@@ -366,7 +366,3 @@ def lifted_encoder(spaces: Spaces, channels: int, stages: int, out: int) -> Lift
         camera.pixel_directions, camera.mount_offset, mount, spaces.max_range, spaces.grid_low, spaces.voxel_size,
         spaces.grid_shape, channels, stages, out,
     )  # fmt: skip
-
-
-def _float(state: State) -> State:
-    return State(state.deter.float(), state.stoch.float(), state.logits.float())
