@@ -1,6 +1,7 @@
 """Training throughput of each learner's preset: env steps and updates per second, updates included.
 
     python bench/train.py --algo mad-dreamer dreamer ppo shac --preset cpu --seconds 60 --repeats 3
+    python bench/train.py --algo mad-dreamer --seconds 60 --repeats 3 --baseline 05fca5f [key=value ...]
 
 Each repeat trains a fresh run (in a temporary folder, TensorBoard off) for ``--seconds`` of wall time after its
 first update (the world-model agents first collect their prefill without updating; that phase is not timed, and
@@ -8,13 +9,20 @@ the Dreamer presets' one-off ``pretrain_updates`` burst after it is skipped), an
 ``metrics.jsonl`` between the first and the last record. Prints one JSON line per algorithm
 (``{"bench": "train", ...}``) with the medians over repeats. For scale, on this machine kind: DiffAero's PPO trains
 at about 3,900 env-steps/s (n_envs 256, 18x32 camera) and its DreamerV3 at about 6.6 env-steps/s.
+
+``--baseline REF`` also measures the same preset at git revision ``REF`` (checked out into a temporary worktree
+and run from there, one repeat at a time, alternating with this code's repeats so that both see the same machine
+load) and prints the ratios. Trailing ``key=value`` overrides apply to this code's runs only.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
+import subprocess
+import sys
 import tempfile
 from pathlib import Path
 
@@ -46,19 +54,19 @@ def rates(run_dir: Path) -> dict[str, float]:
     }
 
 
-def bench(algo: str, preset: str, seconds: float, repeats: int) -> dict:
+def bench(algo: str, preset: str, seconds: float, repeats: int, extra: list[str] = (), first_seed: int = 0) -> dict:
     algorithm = ALGORITHMS[algo]
     name = f"{algorithm.presets}/{preset}"
     base = load_config(algorithm.config, name)
     untimed = getattr(base, "prefill", 0) / PREFILL_STEPS_PER_S  # collection before the first update
-    overrides = ["tensorboard=false", f"time_limit_minutes={(seconds + untimed) / 60.0}"]
+    overrides = ["tensorboard=false", f"time_limit_minutes={(seconds + untimed) / 60.0}", *extra]
     if hasattr(base, "save_replay"):  # world-model agents: no replay files, no held-out scoring in the window
         overrides += ["save_replay=false", f"eval_every={10**12}", "log_every=5"]
     if getattr(base, "pretrain_updates", 0):  # a one-off world-model burst after the prefill, not the steady state
         overrides.append("pretrain_updates=0")
     runs = []
     for repeat in range(repeats):
-        cfg = load_config(algorithm.config, name, [*overrides, f"seed={repeat}"])
+        cfg = load_config(algorithm.config, name, [*overrides, f"seed={first_seed + repeat}"])
         with tempfile.TemporaryDirectory() as folder:
             trainer = algorithm.trainer(cfg, Path(folder) / "run")
             trainer.train(progress=False)
@@ -74,15 +82,77 @@ def bench(algo: str, preset: str, seconds: float, repeats: int) -> dict:
     }
 
 
+def baseline_repeat(worktree: Path, algo: str, preset: str, seconds: float, seed: int) -> dict:
+    """One repeat of this script's bench run on the package checked out in ``worktree`` (found first on the path)."""
+    command = [sys.executable, __file__, "--algo", algo, "--preset", preset, "--seconds", str(seconds)]
+    command += ["--repeats", "1", "--first-seed", str(seed)]
+    environment = {**os.environ, "PYTHONPATH": str(worktree)}
+    done = subprocess.run(command, cwd=worktree, env=environment, capture_output=True, text=True, check=False)
+    if done.returncode:
+        raise RuntimeError(f"the baseline's run failed:\n{done.stderr[-3000:]}")
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def compare(args: argparse.Namespace, algo: str) -> dict:
+    """Alternating repeats of this code and of ``--baseline``; medians of each and their ratios."""
+    root = Path(__file__).resolve().parent.parent
+    with tempfile.TemporaryDirectory() as folder:
+        worktree = Path(folder) / "baseline"
+        subprocess.run(
+            ["git", "worktree", "add", "--detach", str(worktree), args.baseline],
+            cwd=root,
+            check=True,
+            capture_output=True,
+        )
+        try:
+            current, baseline = [], []
+            for repeat in range(args.repeats):
+                current.append(bench(algo, args.preset, args.seconds, 1, args.overrides, repeat))
+                baseline.append(baseline_repeat(worktree, algo, args.preset, args.seconds, repeat))
+        finally:
+            subprocess.run(["git", "worktree", "remove", "--force", str(worktree)], cwd=root, check=False)
+    keys = ("env_steps_per_s", "updates_per_s")
+    medians = {
+        name: {k: statistics.median(r[k] for r in runs) for k in keys}
+        for name, runs in (("current", current), ("baseline", baseline))
+    }
+    return {
+        "bench": "train-compare",
+        "algo": algo,
+        "preset": args.preset,
+        "baseline": args.baseline,
+        "overrides": args.overrides,
+        "repeats": args.repeats,
+        "threads": torch.get_num_threads(),
+        **{f"{name}_{k}": v for name, row in medians.items() for k, v in row.items()},
+        "updates_per_s_each": {
+            "current": [r["updates_per_s"] for r in current],
+            "baseline": [r["updates_per_s"] for r in baseline],
+        },
+        **{f"ratio_{k}": medians["current"][k] / medians["baseline"][k] for k in keys},
+    }
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--algo", nargs="+", choices=list(ALGORITHMS), default=list(ALGORITHMS))
     parser.add_argument("--preset", default="cpu")
     parser.add_argument("--seconds", type=float, default=60.0, help="timed wall time per repeat")
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--first-seed", type=int, default=0, help="seed of the first repeat (one per repeat)")
+    parser.add_argument("--baseline", default="", help="git revision to measure against in the same run")
+    parser.add_argument("overrides", nargs="*", help="key=value config overrides for this code's runs")
     args = parser.parse_args()
+    if args.seconds <= 0 or args.repeats < 1:
+        parser.error(f"--seconds must be > 0 and --repeats >= 1, got {args.seconds} and {args.repeats}")
     for algo in args.algo:
-        print(json.dumps(bench(algo, args.preset, args.seconds, args.repeats)), flush=True)
+        if args.baseline:
+            print(json.dumps(compare(args, algo)), flush=True)
+        else:
+            print(
+                json.dumps(bench(algo, args.preset, args.seconds, args.repeats, args.overrides, args.first_seed)),
+                flush=True,
+            )
 
 
 if __name__ == "__main__":

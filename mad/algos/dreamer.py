@@ -35,15 +35,19 @@ from mad.models.rssm import State, stack
 from mad.models.world_model import WorldModel
 
 ACTOR_GRADIENTS = ("reinforce", "dynamics")
+START_SOURCES = ("replay", "batch")
 
 
 @dataclass
 class ActorCriticConfig:
     units: int = 256  # hidden units of actor and critic
     layers: int = 2
-    context: int = 4  # posterior-filtered replay entries before each imagined rollout
+    context: int = 4  # posterior-filtered entries (at least) before each imagined rollout
     horizon: int = 16  # imagined steps
-    starts: int = 256  # imagined rollouts per update (each from its own replay window)
+    starts: int = 256  # imagined rollouts per update
+    # where they start: the last posterior of a fresh replay window each ("replay"), or posteriors of the world
+    # model's own batch (DreamerV3: no second filter pass; at most batch x (length - context + 1) starts)
+    starts_from: str = "replay"
     gamma: float = 0.997
     lam: float = 0.95  # lambda of the lambda-returns
     actor_lr: float = 3e-5
@@ -58,7 +62,7 @@ class ActorCriticConfig:
     actor_gradient: str = "reinforce"  # "reinforce" (DreamerV3, the paper) or "dynamics" (backprop through the model)
     grad_clip: float = 100.0
     eps: float = 1e-5
-    precision: str = "float32"  # "bfloat16": the imagined rollouts under autocast (returns and losses in float32)
+    precision: str = "float32"  # "bfloat16": the networks' passes under autocast (states, returns, losses in float32)
 
     def __post_init__(self) -> None:
         check_range("agent.units", self.units, 1, 1 << 16)
@@ -82,6 +86,7 @@ class ActorCriticConfig:
         check_range("agent.grad_clip", self.grad_clip, 1e-6, 1e9)
         check_range("agent.eps", self.eps, 0.0, 1.0)
         check_choice("agent.actor_gradient", self.actor_gradient, ACTOR_GRADIENTS)
+        check_choice("agent.starts_from", self.starts_from, START_SOURCES)
         check_choice("agent.precision", self.precision, ("float32", "bfloat16"))
 
 
@@ -171,7 +176,7 @@ class Actor(nn.Module):
         self.std_offset = math.log(fraction / (1.0 - fraction))  # sigmoid(offset) = fraction
 
     def _mean_std(self, feature: Tensor) -> tuple[Tensor, Tensor]:
-        mean, std = self.net(feature).chunk(2, -1)
+        mean, std = self.net(feature).float().chunk(2, -1)  # (float32 also under a bfloat16 autocast)
         return torch.tanh(mean), self.min_std + (self.max_std - self.min_std) * torch.sigmoid(std + self.std_offset)
 
     def forward(self, feature: Tensor) -> Independent:
@@ -265,7 +270,8 @@ class ActorCritic(nn.Module):
         returns = lambda_returns(heads["reward"], continuation, value, cfg.gamma, cfg.lam)
         weight = _survival_weight(continuation, cfg.gamma)
         scale = self.normaliser.update(returns)
-        entropy = self.actor(feature[:, :-1].detach()).entropy()
+        with self._autocast(feature):
+            entropy = self.actor(feature[:, :-1].detach()).entropy()
         actor_loss = -(weight * (returns / scale + cfg.entropy * entropy)).mean()
         _check_finite("agent/actor_loss", actor_loss)
         parameters = list(self.actor.parameters())
@@ -312,9 +318,10 @@ class ActorCritic(nn.Module):
         """Two-hot regression of the critic on ``returns`` [B, H] of the states ``feature[:, :-1]``, pulled
         towards the slow critic; then the slow critic's EMA step."""
         cfg = self.cfg
-        with torch.no_grad():
-            slow_value = self.slow_critic.value(feature[:, :-1])
-        logits = self.critic(feature[:, :-1])
+        with self._autocast(feature):  # (agent.precision: the passes; the loss in float32)
+            with torch.no_grad():
+                slow_value = self.slow_critic.value(feature[:, :-1]).float()
+            logits = self.critic(feature[:, :-1]).float()
         critic_loss = self.critic.loss(logits, returns) + cfg.slow_regulariser * self.critic.loss(logits, slow_value)
         critic_loss = (weight * critic_loss).mean()
         _check_finite("agent/critic_loss", critic_loss)

@@ -23,7 +23,8 @@ from mad.algos.world_model_trainer import WorldModelTrainConfig, WorldModelTrain
 from mad.config import ConfigError, check_choice, check_range
 from mad.envs.navigation import NavigationEnv
 from mad.envs.policies import POLICIES, Policy, make_policy
-from mad.models.rssm import index
+from mad.models.reconstruction import steps_into_episode
+from mad.models.rssm import State, index
 from mad.models.world_model import OBSERVE_KEYS, WorldModel
 from mad.utils.checkpoint import load_checkpoint
 
@@ -105,6 +106,23 @@ class DreamerTrainer(WorldModelTrainer):
 
         return policy
 
+    def imagination_starts(self, posterior: State, batch: dict[str, Tensor]) -> State:
+        """The start states [S] of this update's imagined rollouts (``agent.starts_from``): the last posterior of
+        ``agent.starts`` fresh replay windows of ``agent.context`` entries, or up to ``agent.starts`` distinct
+        posteriors of the world-model batch (``posterior`` [B, T]) at least ``agent.context - 1`` entries into
+        their episode (a row's first entry counts as an episode start: the filter starts there)."""
+        agent = self.cfg.agent
+        if agent.starts_from == "batch":
+            is_first = batch["is_first"].clone()
+            is_first[:, 0] = True
+            rows, steps = (steps_into_episode(is_first) >= agent.context - 1).nonzero(as_tuple=True)
+            pick = torch.randperm(rows.numel(), generator=self.generator)[: agent.starts].to(rows.device)
+            return index(posterior, (rows[pick], steps[pick]))
+        windows = self.replay.sample(agent.starts, agent.context, self.generator, keys=OBSERVE_KEYS)
+        with torch.no_grad():
+            filtered, _ = self.model.observe(windows)
+        return index(filtered, (slice(None), -1))
+
     def payload(self) -> dict:
         return {
             **super().payload(),
@@ -128,15 +146,11 @@ class DreamerTrainer(WorldModelTrainer):
         return super().updates_due() + burst
 
     def update(self) -> dict[str, Tensor]:
-        metrics = super().update()
+        metrics, posterior, batch = self.model_update()
         if self.updates <= self.cfg.pretrain_updates:
             return metrics
-        agent = self.cfg.agent
-        windows = self.replay.sample(agent.starts, agent.context, self.generator, keys=OBSERVE_KEYS)
-        with torch.no_grad():
-            posterior, _ = self.model.observe(windows)
         try:
-            metrics.update(self.agent.update(self.model, index(posterior, (slice(None), -1))))
+            metrics.update(self.agent.update(self.model, self.imagination_starts(posterior, batch)))
         except FloatingPointError as error:
             raise FloatingPointError(
                 f"{error} at update {self.updates}; stopped, the last checkpoint in {str(self.run_dir)!r} is intact"

@@ -131,7 +131,7 @@ class MADFeatures:
                 cfg.batch_size, cfg.sequence_length, self.generator, cfg.replay.terminal_fraction
             )
             where = f"world-model update {self.updates}"
-            metrics.append(world_model_step(self.model, self.optimizer, batch, where, self.run_dir))
+            metrics.append(world_model_step(self.model, self.optimizer, batch, where, self.run_dir)[0])
             self.updates += 1
         return metrics
 

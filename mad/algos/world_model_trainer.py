@@ -28,6 +28,7 @@ from mad.envs.curriculum import CurriculumConfig
 from mad.envs.navigation import PROPRIOCEPTION_DIM, NavigationConfig, NavigationEnv
 from mad.envs.policies import POLICIES, Policy, make_policy
 from mad.models.reconstruction import score_world_model
+from mad.models.rssm import State
 from mad.models.world_model import Spaces, WorldModel, WorldModelConfig
 from mad.sim.fusion import REFERENCE_MAPS
 from mad.utils.checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
@@ -157,10 +158,13 @@ def initialise_world_model(
     model: WorldModel, path: str, spaces: Spaces, device: torch.device, field: str = "init_from"
 ) -> None:
     """Load the world-model weights of the checkpoint ``path`` into ``model``: the same spaces and architecture
-    (loss weights and learning rates may differ); a clear error naming the config ``field`` otherwise."""
+    (loss weights and learning rates may differ; a detached picture-only depth decoder that ``model`` does without
+    is left behind); a clear error naming the config ``field`` otherwise."""
     payload = world_model_checkpoint(path, spaces, device, field)
     mine = model.state_dict()
     theirs = payload["model"]
+    if model.depth_head is None and payload["config"]["model"].get("depth_decoder") == "detached":
+        theirs = {k: v for k, v in theirs.items() if not k.startswith("depth_head.")}
     different = sorted(
         set(mine) ^ set(theirs) | {k for k in set(mine) & set(theirs) if mine[k].shape != theirs[k].shape}
     )
@@ -186,10 +190,11 @@ def updates_due(replay_ratio: float, collected: int, prefill: int, batch_entries
 
 def world_model_step(
     model: WorldModel, optimizer: torch.optim.Optimizer, batch: dict[str, torch.Tensor], where: str, run_dir: Path
-) -> dict[str, torch.Tensor]:
-    """One gradient step of the world-model loss on ``batch``; a non-finite loss stops with a clear message
-    (before the step, so the model and the last checkpoint in ``run_dir`` stay as they were)."""
-    loss, metrics, _ = model.loss(batch)
+) -> tuple[dict[str, torch.Tensor], State]:
+    """One gradient step of the world-model loss on ``batch``: its metrics and the batch's posteriors [B, T]
+    (detached; where imagination may start). A non-finite loss stops with a clear message (before the step, so
+    the model and the last checkpoint in ``run_dir`` stay as they were)."""
+    loss, metrics, posterior = model.loss(batch)
     if not torch.isfinite(loss):
         terms = ", ".join(f"{k}={float(v):.4g}" for k, v in metrics.items())
         raise FloatingPointError(
@@ -200,7 +205,7 @@ def world_model_step(
     loss.backward()
     metrics["grad_norm"] = torch.nn.utils.clip_grad_norm_(model.parameters(), model.cfg.grad_clip)
     optimizer.step()
-    return metrics
+    return metrics, posterior.detach()
 
 
 class WorldModelTrainer:
@@ -276,11 +281,15 @@ class WorldModelTrainer:
 
     # --------------------------------------------------------------------------------------------- training
     def update(self) -> dict[str, torch.Tensor]:
+        return self.model_update()[0]
+
+    def model_update(self) -> tuple[dict[str, torch.Tensor], State, dict[str, torch.Tensor]]:
+        """One world-model step on a fresh replay batch: (metrics, the batch's posteriors [B, T], the batch)."""
         cfg = self.cfg
         batch = self.replay.sample(cfg.batch_size, cfg.sequence_length, self.generator, cfg.replay.terminal_fraction)
-        metrics = world_model_step(self.model, self.optimizer, batch, f"update {self.updates}", self.run_dir)
+        metrics, posterior = world_model_step(self.model, self.optimizer, batch, f"update {self.updates}", self.run_dir)
         self.updates += 1
-        return metrics
+        return metrics, posterior, batch
 
     def updates_due(self) -> int:
         cfg = self.cfg

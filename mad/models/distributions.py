@@ -66,10 +66,12 @@ def unimix_probs(logits: Tensor, unimix: float) -> Tensor:
 
 
 def categorical_sample(logits: Tensor, unimix: float, generator: torch.Generator | None = None) -> Tensor:
-    """One-hot samples [..., groups, classes] of the unimix probabilities, straight-through gradient."""
+    """One-hot samples [..., groups, classes] of the unimix probabilities, straight-through gradient. Drawn by
+    inverse CDF, one uniform per group (``torch.multinomial`` draws an exponential per class: 20x slower)."""
     probs = unimix_probs(logits, unimix)
-    flat = probs.reshape(-1, probs.shape[-1])
-    index = torch.multinomial(flat.detach(), 1, generator=generator).view(probs.shape[:-1])
+    cdf = probs.detach().float().cumsum(-1)
+    u = torch.rand(*cdf.shape[:-1], 1, generator=generator, device=cdf.device, dtype=cdf.dtype) * cdf[..., -1:]
+    index = (cdf <= u).sum(-1).clamp_max(probs.shape[-1] - 1)
     sample = F.one_hot(index, probs.shape[-1]).to(probs.dtype)
     return sample + probs - probs.detach()
 

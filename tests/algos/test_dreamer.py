@@ -409,3 +409,26 @@ def test_pretrain_updates_train_the_model_alone_first(tmp_path):
     entries = cfg.batch_size * cfg.sequence_length
     assert more.updates == 5 + int(cfg.replay_ratio * (320 - 160) // entries)
     assert any(not torch.equal(v, agent[k]) for k, v in more.agent.state_dict().items())
+
+
+@pytest.mark.parametrize("starts", [5, 1000])
+def test_batch_imagination_starts_are_distinct_posteriors_with_context(tmp_path, starts):
+    """``agent.starts_from=batch``: the starts are distinct entries of the world-model batch's posteriors, each at
+    least ``agent.context - 1`` entries into its episode (a row's first entry starting one), as many as asked
+    for or all such entries when there are fewer."""
+    trainer = DreamerTrainer(_config("mad-dreamer", "agent.starts_from=batch", f"agent.starts={starts}"), tmp_path)
+    rows, length, context = 3, 10, trainer.cfg.agent.context
+    is_first = torch.zeros(rows, length, dtype=torch.bool)
+    is_first[1, 5] = True  # an episode start inside row 1
+    code = torch.arange(rows * length, dtype=torch.float32).view(rows, length)  # entry (r, t) -> r * length + t
+    latent = torch.zeros(rows, length, 2, 2)
+    posterior = State(code[..., None].expand(rows, length, 4), latent, latent)
+    start = trainer.imagination_starts(posterior, {"is_first": is_first})
+    picked = start.deter[:, 0].long()
+    row, step = picked // length, picked % length
+    since = torch.where((row == 1) & (step >= 5), step - 5, step)  # entries since the episode start
+    assert (since >= context - 1).all()
+    assert picked.unique().numel() == picked.numel()
+    eligible = rows * (length - context + 1) - (context - 1)  # row 1 loses the first context - 1 after its reset
+    assert picked.numel() == min(starts, eligible)
+    assert torch.equal(start.stoch, torch.zeros(picked.numel(), 2, 2))

@@ -182,5 +182,11 @@ def test_init_from_starts_a_run_from_a_trained_world_model(tmp_path):
     assert reward and any(not torch.equal(trainer.model.state_dict()[key], expected[key]) for key in reward)
     with pytest.raises(ConfigError, match=r"init_from=.*architectures differ.*deter=64 \(here 32\)"):
         WorldModelTrainer(_config(f"init_from={path}", "model.deter=32"), tmp_path / "bad")
+    pictures = WorldModelTrainer(_config("model.depth_decoder=detached"), tmp_path / "pictures")
+    pictures.save()  # a model with a picture-only depth decoder starts one without it (the rest loaded)
+    lean = WorldModelTrainer(_config(f"init_from={tmp_path / 'pictures' / CHECKPOINT}"), tmp_path / "lean")
+    assert lean.model.depth_head is None
+    expected = pictures.model.state_dict()
+    assert all(torch.equal(value, expected[key]) for key, value in lean.model.state_dict().items())
     with pytest.raises(ConfigError, match="init_from"):
         WorldModelTrainer(_config(f"init_from={tmp_path / 'missing.pt'}"), tmp_path / "bad2")

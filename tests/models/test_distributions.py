@@ -64,6 +64,25 @@ def test_unimix_and_straight_through_sample():
     assert logits.grad is not None and logits.grad.abs().sum() > 0  # gradient flows through the probabilities
 
 
+def test_categorical_sample_frequencies_match_the_unimix_probabilities():
+    """The inverse-CDF draw against its distribution: 40,000 draws of each of 8 random groups (skewed and flat
+    logits, 16 classes) land in each class at its unimix probability (within 5 standard errors, every class
+    reachable, no class outside the range)."""
+    g = torch.Generator().manual_seed(3)
+    logits = 4.0 * torch.randn(8, 16, generator=g)
+    logits[0] = 0.0  # flat
+    logits[1, 5] = 60.0  # one dominant class: the others only through the 1 % mix
+    draws = 40_000
+    samples = categorical_sample(logits.expand(draws, 8, 16), 0.01, torch.Generator().manual_seed(4)).detach()
+    samples = samples.round()  # (the straight-through value is the one-hot up to float rounding)
+    assert torch.equal(samples.sum(-1), torch.ones(draws, 8))
+    frequency = samples.mean(0)  # [8, 16]
+    probs = unimix_probs(logits, 0.01)
+    standard_error = (probs * (1 - probs) / draws).sqrt()
+    assert ((frequency - probs).abs() <= 5 * standard_error + 1e-6).all()
+    assert (frequency > 0).all()
+
+
 def test_kl_and_free_bits():
     p = torch.tensor([[0.5, 0.5], [0.9, 0.1]])
     q = torch.tensor([[0.25, 0.75], [0.5, 0.5]])
