@@ -8,6 +8,7 @@ atomically every ``checkpoint_minutes`` and at the end; ``--resume`` continues w
 
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -140,22 +141,25 @@ class OnPolicyTrainer:
         )
         logged: dict[str, float] = {}
         try:
-            while self.env_steps < cfg.env_steps and clock.running():
-                before = self.env_steps
-                metrics = self.iteration()
-                self.updates += 1
-                check_finite(metrics, self.updates, self.run_dir)
-                bar.update(self.env_steps - before)
-                if self.updates % cfg.log_every == 0:
-                    metrics.update(self.stats.pop())
-                    metrics.update(clock.throughput(self.env_steps, self.updates))
-                    logged = self.logger.log(self.env_steps, metrics)
-                    bar.set_postfix(progress_postfix(logged, self.updates))
-                if clock.checkpoint_due():
-                    self.train_seconds = clock.train_seconds()
-                    self.save()
-            self.train_seconds = clock.train_seconds()
-            self.save()
+            with clock.stop_on_signal():
+                while self.env_steps < cfg.env_steps and clock.running():
+                    before = self.env_steps
+                    metrics = self.iteration()
+                    self.updates += 1
+                    check_finite(metrics, self.updates, self.run_dir)
+                    bar.update(self.env_steps - before)
+                    if self.updates % cfg.log_every == 0:
+                        metrics.update(self.stats.pop())
+                        metrics.update(clock.throughput(self.env_steps, self.updates))
+                        logged = self.logger.log(self.env_steps, metrics)
+                        bar.set_postfix(progress_postfix(logged, self.updates))
+                    if clock.checkpoint_due():
+                        self.train_seconds = clock.train_seconds()
+                        self.save()
+                self.train_seconds = clock.train_seconds()
+                self.save()
+                if clock.stop_requested:
+                    bar.write(f"stopped on request at {self.env_steps} env steps; resume with --resume", sys.stderr)
         finally:
             bar.close()
             self.logger.close()

@@ -4,7 +4,10 @@ wall-clock bookkeeping of a training loop, episode and reward-term statistics an
 from __future__ import annotations
 
 import math
+import signal
+import threading
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import torch
@@ -55,9 +58,32 @@ class RunClock:
         self.checkpoint_seconds = 60.0 * checkpoint_minutes
         self.started_steps, self.started_updates, self.seconds_before = env_steps, updates, seconds_before
 
+    stop_requested = False  # set by :meth:`stop_on_signal`'s handler
+
     def running(self) -> bool:
-        """False once the time limit has passed."""
-        return time.monotonic() < self.deadline
+        """False once the time limit has passed or a stop was requested."""
+        return not self.stop_requested and time.monotonic() < self.deadline
+
+    @contextmanager
+    def stop_on_signal(self):
+        """While inside, SIGTERM and SIGINT (Ctrl-C, ``kill``) only request a stop: the loop finishes its step,
+        checkpoints and returns, so nothing since the last checkpoint is lost; a second signal interrupts at once.
+        Outside the main thread (where handlers cannot be set) a no-op."""
+        if threading.current_thread() is not threading.main_thread():
+            yield
+            return
+
+        def request(signum, frame):
+            if self.stop_requested:
+                raise KeyboardInterrupt
+            self.stop_requested = True
+
+        previous = {sig: signal.signal(sig, request) for sig in (signal.SIGTERM, signal.SIGINT)}
+        try:
+            yield
+        finally:
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
 
     def train_seconds(self) -> float:
         return self.seconds_before + time.monotonic() - self.started

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import ClassVar
@@ -323,35 +324,39 @@ class WorldModelTrainer:
         pending: list[dict[str, torch.Tensor]] = []
         evaluation: dict[str, float] = {}
         try:
-            while self.env_steps < cfg.env_steps and clock.running():
-                self.collector.step()
-                self.env_steps += self.env.n_envs
-                bar.update(self.env.n_envs)
-                for _ in range(max(0, self.updates_due())):
-                    pending.append(self.update())
-                    if self.updates % cfg.log_every == 0:
-                        record = {k: torch.stack([m[k] for m in pending]).mean() for k in pending[0]}
-                        record.update(self.collector.pop_stats())
-                        record.update(clock.throughput(self.env_steps, self.updates))
-                        logged = self.logger.log(self.env_steps, record)
-                        bar.set_postfix(progress_postfix(logged, self.updates))
-                        pending = []
-                if self.env_steps - last_eval_at >= cfg.eval_every and self.updates:
+            with clock.stop_on_signal():
+                while self.env_steps < cfg.env_steps and clock.running():
+                    self.collector.step()
+                    self.env_steps += self.env.n_envs
+                    bar.update(self.env.n_envs)
+                    for _ in range(max(0, self.updates_due())):
+                        pending.append(self.update())
+                        if self.updates % cfg.log_every == 0:
+                            record = {k: torch.stack([m[k] for m in pending]).mean() for k in pending[0]}
+                            record.update(self.collector.pop_stats())
+                            record.update(clock.throughput(self.env_steps, self.updates))
+                            logged = self.logger.log(self.env_steps, record)
+                            bar.set_postfix(progress_postfix(logged, self.updates))
+                            pending = []
+                    if self.env_steps - last_eval_at >= cfg.eval_every and self.updates:
+                        evaluation = self.logger.log(self.env_steps, self.evaluate())
+                        last_eval_at = self.env_steps
+                        bar.write(_summary(self.env_steps, evaluation))
+                    validation = self.validate(final=False)
+                    if validation:
+                        self.logger.log(self.env_steps, validation)
+                    if clock.checkpoint_due():
+                        self.train_seconds = clock.train_seconds()
+                        self.save()
+                if not clock.stop_requested:  # (a requested stop only checkpoints)
                     evaluation = self.logger.log(self.env_steps, self.evaluate())
-                    last_eval_at = self.env_steps
-                    bar.write(_summary(self.env_steps, evaluation))
-                validation = self.validate(final=False)
-                if validation:
-                    self.logger.log(self.env_steps, validation)
-                if clock.checkpoint_due():
-                    self.train_seconds = clock.train_seconds()
-                    self.save()
-            evaluation = self.logger.log(self.env_steps, self.evaluate())
-            validation = self.validate(final=True)
-            if validation:
-                self.logger.log(self.env_steps, validation)
-            self.train_seconds = clock.train_seconds()
-            self.save()
+                    validation = self.validate(final=True)
+                    if validation:
+                        self.logger.log(self.env_steps, validation)
+                self.train_seconds = clock.train_seconds()
+                self.save()
+                if clock.stop_requested:
+                    bar.write(f"stopped on request at {self.env_steps} env steps; resume with --resume", sys.stderr)
         finally:
             bar.close()
             self.logger.close()
