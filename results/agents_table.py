@@ -1,0 +1,68 @@
+"""The README's navigation table (Markdown) from the run folders in ``results/``.
+
+    python results/agents_table.py        # prints the table of README.md (section "Where the agents stand")
+
+Each listed folder holds ``run.json`` (algo, training minutes, env steps, updates, command, commit) and the
+``mad eval`` JSON of both held-out scenes: ``eval_cluttered.json`` / ``eval_forest.json``, or for agents on a world
+model ``eval_<scene>_mode.json`` (acting on the latent mode, ``mad eval``'s default) beside
+``eval_<scene>_sample.json`` (on sampled latents, as the actor was trained). Cells: success / collision / out of
+arena / time out, in %; a second cell after ";" where sampled-latent evaluations exist.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+ROWS = [  # folder, note shown beside it (the README's order)
+    ("ppo-cpu-30min-floor", "seed 0"),
+    ("ppo-cpu-30min-floor-seed1", ""),
+    ("shac-cpu-30min-margin0", ""),
+    ("mad-ppo-cpu-30min-floor", ""),
+    ("mad-shac-cpu-30min-margin0", ""),
+    ("dreamer-cpu-60min", "one core"),
+    ("mad-dreamer-cpu-60min", "one core; the preset before: grid weight 1, sensory x3000"),
+    ("mad-dreamer-cpu-60min-balanced-s0", "one core; grid weight 0.01, sensory x1000"),
+    ("mad-dreamer-cpu-60min-balanced-s1", "the same, seed 1, on the other core"),
+    ("mad-dreamer-cpu-105min-balanced-s0", "seed 0 resumed for 45 more minutes"),
+    ("mad-dreamer-cpu-60min-exit5-s0", "the preset then with `env.reward.exit=5`, one core"),
+    ("dreamer-cpu-60min-exit5-s0", "the same on depth, on the other core"),
+    (
+        "mad-dreamer-cpu-30min-open-then-30min-cluttered-exit5-s0",
+        "30 minutes with no obstacles, then 30 with them; `exit=5`",
+    ),
+]
+OUTCOMES = ("success_rate", "collision_rate", "out_of_arena_rate", "time_out_rate")
+
+
+def _cell(path: Path) -> str:
+    scores = json.loads(path.read_text())
+    return " / ".join(f"{100 * scores[key]:.0f}" for key in OUTCOMES)
+
+
+def _scene(folder: Path, scene: str) -> str:
+    """The scene's cell: the plain or latent-mode evaluation, then the sampled-latent one if there is one."""
+    plain, mode, sample = (folder / f"eval_{scene}{suffix}.json" for suffix in ("", "_mode", "_sample"))
+    cells = [_cell(path) for path in (plain, mode, sample) if path.is_file()]
+    if not cells:
+        raise FileNotFoundError(f"{folder}: no evaluation of the {scene} scene")
+    return "; ".join(cells)
+
+
+def row(name: str, note: str) -> str:
+    folder = HERE / name
+    run = json.loads((folder / "run.json").read_text())
+    label = f"`{name}`" + (f" ({note})" if note else "")
+    cells = [f"`{run['algo']}`", label, f"{run['minutes']:.1f}", f"{run['env_steps']:,}", f"{run['updates']:,}"]
+    cells += [_scene(folder, "cluttered"), _scene(folder, "forest")]
+    return "| " + " | ".join(cells) + " |"
+
+
+def table() -> str:
+    header = "| `--algo` | run (`results/`) | minutes | env steps | updates | cluttered | forest 20 m^2, 5 m/s |"
+    return "\n".join([header, "|---|---|---|---|---|---|---|", *(row(name, note) for name, note in ROWS)])
+
+
+if __name__ == "__main__":
+    print(table())
