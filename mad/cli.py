@@ -265,6 +265,9 @@ def _add_scene_arguments(p: argparse.ArgumentParser) -> None:
     """The evaluation arguments ``mad eval`` and ``mad fly`` share."""
     p.add_argument("--scene", choices=SCENES, help="scene kind (default: the run's)")
     p.add_argument("--sparsity", type=float, help="forest: area per tree in m^2 (default: the run's)")
+    p.add_argument(
+        "--obstacles", type=int, help="cluttered: obstacle count before clearance removal (default: the run's)"
+    )
     p.add_argument("--max-speed", type=float, help="desired max speed in m/s for every episode (default: the run's)")
     p.add_argument(
         "--side-margin",
@@ -285,8 +288,8 @@ def _add_scene_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def eval_env_config(env, args: argparse.Namespace):
-    """The run's env config ``env`` with the scene, sparsity, side margin, speed, success rule and seed asked for
-    (no grid maps: agents act on depth and proprioception; no gradients through the simulator; no curriculum)."""
+    """The run's env config ``env`` with the scene, sparsity, obstacle count, side margin, speed, success rule and
+    seed asked for (no grid maps: agents act on depth and proprioception; no simulator gradients; no curriculum)."""
     import dataclasses
 
     scene = env.scene
@@ -294,6 +297,8 @@ def eval_env_config(env, args: argparse.Namespace):
         scene = dataclasses.replace(scene, kind=args.scene)
     if args.sparsity is not None:
         scene = dataclasses.replace(scene, sparsity=args.sparsity)
+    if args.obstacles is not None:
+        scene = dataclasses.replace(scene, n_obstacles=args.obstacles)
     if args.side_margin is not None:
         scene = dataclasses.replace(scene, side_margin=args.side_margin)
     max_speed = env.max_speed if args.max_speed is None else (args.max_speed, args.max_speed)
@@ -326,6 +331,8 @@ def _score(policy, env_cfg, args: argparse.Namespace, source: dict) -> int:
     summary = {**source, "scene": env_cfg.scene.kind, "seed": args.seed, **scores}
     if env_cfg.scene.kind == "forest":
         summary["sparsity"] = env_cfg.scene.sparsity
+    if env_cfg.scene.kind == "cluttered":
+        summary["obstacles"] = env_cfg.scene.n_obstacles
     if env_cfg.scene.kind in ("cluttered", "forest"):
         summary["side_margin"] = env_cfg.scene.side_margin
     summary["max_speed"] = list(env_cfg.max_speed)

@@ -117,6 +117,14 @@ def test_cli_train_ppo(tmp_path, capsys):
     assert main(["train", "--algo", "ppo", "--preset", "tiny", "--run-dir", run, "env_steps=256"]) == 0
     lines = [json.loads(line) for line in capsys.readouterr().out.splitlines() if line.startswith("{")]
     assert lines[0]["parameters"]["actor"] > 0 and lines[-1]["env_steps"] == 256
+    # mad eval at another obstacle count of the cluttered scene (e.g. a curriculum's easier stages)
+    out = tmp_path / "eval.json"
+    args = ["eval", f"{run}/checkpoint.pt", "--scene", "cluttered", "--episodes", "2", "--out", str(out)]
+    assert main([*args, "--obstacles", "0"]) == 0
+    assert json.loads(out.read_text())["obstacles"] == 0
+    capsys.readouterr()
+    assert main([*args, "--obstacles", "-1"]) == 2
+    assert "scene.n_obstacles=-1" in capsys.readouterr().err
 
 
 @pytest.mark.learning
