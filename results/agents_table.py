@@ -16,6 +16,7 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 ROWS = [  # folder, note shown beside it (the README's order)
+    ("ppo-cpu-curriculum-s0", "curriculum, progress 0.1; `pretrained/ppo-cpu.pt`"),
     ("ppo-cpu-30min-floor", "seed 0"),
     ("ppo-cpu-30min-floor-seed1", ""),
     ("shac-cpu-30min-margin0", ""),
@@ -31,6 +32,11 @@ ROWS = [  # folder, note shown beside it (the README's order)
     (
         "mad-dreamer-cpu-30min-open-then-30min-cluttered-exit5-s0",
         "30 minutes with no obstacles, then 30 with them; `exit=5`",
+    ),
+    (
+        "mad-dreamer-cpu-curriculum-s0",
+        "the faster preset, curriculum, progress 0.1, `exit=5`, from `mad-wm-cpu-target.pt`; its 59-minute "
+        "checkpoint (about 28 of the minutes paused), `pretrained/mad-dreamer-cpu.pt`; latent mode; sampled",
     ),
 ]
 OUTCOMES = ("success_rate", "collision_rate", "out_of_arena_rate", "time_out_rate")

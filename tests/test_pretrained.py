@@ -67,3 +67,15 @@ def test_shipped_world_models_load_where_the_learners_take_them():
     assert not model.cfg.task_agnostic and model.reward_head is not None
     saved = torch.load(TARGET_WORLD_MODEL, map_location="cpu", weights_only=True)["model"]
     assert all(torch.equal(v, saved[k].float()) for k, v in model.state_dict().items())
+
+
+def test_shipped_ppo_agent_loads_with_weights_only_and_reaches_targets():
+    """``pretrained/ppo-cpu.pt`` (the README's main command): a slim PPO checkpoint that the safe loader reads and
+    that reaches the target through the margin-free cluttered scene in some of 4 held-out episodes (72 % of 64)."""
+    path = PRETRAINED.with_name("ppo-cpu.pt")
+    payload = torch.load(path, map_location="cpu", weights_only=True)
+    assert payload["slim"] and path.stat().st_size < 2 * 2**20
+    policy, cfg = load_agent(path)
+    scene = dataclasses.replace(cfg.env.scene, kind="cluttered", side_margin=0.0)
+    scores = evaluate_policy(dataclasses.replace(cfg.env, scene=scene, seed=12345), policy, episodes=4)
+    assert scores["success_rate"] >= 0.5
