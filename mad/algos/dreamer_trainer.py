@@ -113,9 +113,7 @@ class DreamerTrainer(WorldModelTrainer):
         their episode (a row's first entry counts as an episode start: the filter starts there)."""
         agent = self.cfg.agent
         if agent.starts_from == "batch":
-            is_first = batch["is_first"].clone()
-            is_first[:, 0] = True
-            rows, steps = (steps_into_episode(is_first) >= agent.context - 1).nonzero(as_tuple=True)
+            rows, steps = (steps_into_episode(batch["is_first"]) >= agent.context - 1).nonzero(as_tuple=True)
             pick = torch.randperm(rows.numel(), generator=self.generator)[: agent.starts].to(rows.device)
             return index(posterior, (rows[pick], steps[pick]))
         windows = self.replay.sample(agent.starts, agent.context, self.generator, keys=OBSERVE_KEYS)

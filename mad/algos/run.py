@@ -57,8 +57,7 @@ class RunClock:
         self.deadline = self.started + 60.0 * time_limit_minutes if time_limit_minutes else math.inf
         self.checkpoint_seconds = 60.0 * checkpoint_minutes
         self.started_steps, self.started_updates, self.seconds_before = env_steps, updates, seconds_before
-
-    stop_requested = False  # set by :meth:`stop_on_signal`'s handler
+        self.stop_requested = False  # set by :meth:`stop_on_signal`'s handler
 
     def running(self) -> bool:
         """False once the time limit has passed or a stop was requested."""
