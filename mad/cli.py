@@ -276,6 +276,11 @@ def _add_scene_arguments(p: argparse.ArgumentParser) -> None:
         "leads through the obstacles; default: the run's)",
     )
     p.add_argument(
+        "--side-walls",
+        choices=("on", "off"),
+        help="cluttered / forest: visible walls at the arena's lateral limits (default: the run's)",
+    )
+    p.add_argument(
         "--success-rule",
         choices=SUCCESS_RULES,
         help="arrival: reaching the target ends the episode as a success; hold: a success is being at the target "
@@ -288,8 +293,9 @@ def _add_scene_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def eval_env_config(env, args: argparse.Namespace):
-    """The run's env config ``env`` with the scene, sparsity, obstacle count, side margin, speed, success rule and
-    seed asked for (no grid maps: agents act on depth and proprioception; no simulator gradients; no curriculum)."""
+    """The run's env config ``env`` with the scene, sparsity, obstacle count, side margin and walls, speed, success
+    rule and seed asked for (no grid maps: agents act on depth and proprioception; no simulator gradients; no
+    curriculum)."""
     import dataclasses
 
     scene = env.scene
@@ -301,6 +307,8 @@ def eval_env_config(env, args: argparse.Namespace):
         scene = dataclasses.replace(scene, n_obstacles=args.obstacles)
     if args.side_margin is not None:
         scene = dataclasses.replace(scene, side_margin=args.side_margin)
+    if args.side_walls is not None:
+        scene = dataclasses.replace(scene, side_walls=args.side_walls == "on")
     max_speed = env.max_speed if args.max_speed is None else (args.max_speed, args.max_speed)
     rule = env.success_rule if args.success_rule is None else args.success_rule
     from mad.envs.curriculum import CurriculumConfig
@@ -335,6 +343,7 @@ def _score(policy, env_cfg, args: argparse.Namespace, source: dict) -> int:
         summary["obstacles"] = env_cfg.scene.n_obstacles
     if env_cfg.scene.kind in ("cluttered", "forest"):
         summary["side_margin"] = env_cfg.scene.side_margin
+        summary["side_walls"] = env_cfg.scene.side_walls
     summary["max_speed"] = list(env_cfg.max_speed)
     summary["success_rule"] = env_cfg.success_rule
     text = _json(summary)

@@ -462,7 +462,7 @@ class NavigationEnv:
         }
 
     def _sample_episodes(self, n: int) -> EpisodeSpec:
-        scene = generate_scene(self.cfg.scene, n, self.generator, self.device)
+        scene = generate_scene(self.cfg.scene, n, self.generator, self.device, self.curriculum.obstacle_fraction)
         params = DynamicsParams.sample(self.cfg.dynamics, n, self.generator, self.device)
         if self.camera is None:
             mount = torch.eye(3, device=self.device).expand(n, 3, 3).clone()
@@ -470,10 +470,6 @@ class NavigationEnv:
             mount = self.camera.sample_mount(n, self.generator)
         low, high = (self.curriculum.speed_scale * v for v in self.cfg.max_speed)
         max_speed = low + (high - low) * torch.rand(n, generator=self.generator, device=self.device)
-        keep = self.curriculum.obstacle_fraction
-        if keep < 1.0:  # the curriculum's thinner scenes: each obstacle kept with probability ``keep``
-            for family in scene.families:
-                family.mask &= torch.rand(family.mask.shape, generator=self.generator, device=self.device) < keep
         return EpisodeSpec(scene, params, mount, max_speed)
 
     def load_curriculum(self, state: dict) -> None:

@@ -11,6 +11,10 @@ ground at z = 0, start near the origin and the target along +x):
 - ``forest``: vertical cylinders of radius ``tree_radius`` (height 6-10), one per square cell of area ``sparsity``
   (side sqrt(sparsity)), jittered uniformly inside its cell so that neighbours never overlap; the cells tile a
   ``length`` x ``width`` area, the start lies 3 m before it and the target 3 m after it.
+- ``side_walls`` (cluttered / forest, an option beyond the paper): two 0.2 m boxes along the arena's long sides,
+  from the ground to the ceiling, so that drifting sideways ends in a wall the camera and the maps see (a
+  collision) instead of at an invisible arena limit (an exit). Walls (these and the corridor's) are never thinned
+  by a curriculum's ``obstacle_fraction``.
 - ``corridor``: a 5 m x 40 m corridor (walls and a 4 m ceiling as boxes) with obstacles (boxes or cylinders, up to
   1.6 m wide) at irregular spacing of 2.5-5 m along it; start at x = 0, target at x = 40.
 """
@@ -49,6 +53,7 @@ class SceneConfig:
     clearance: float = 1.5  # cluttered: free radius around start and target (m)
     flight_height: tuple[float, float] = (1.0, 3.0)  # start / target height range (m)
     ceiling: float = 8.0  # arena top for cluttered / forest (m); leaving the arena terminates
+    side_walls: bool = False  # cluttered / forest: visible walls just inside the arena's lateral limits
 
     def __post_init__(self) -> None:
         check_choice("scene.kind", self.kind, SCENE_KINDS)
@@ -61,6 +66,8 @@ class SceneConfig:
         check_range("scene.clearance", self.clearance, 0.0, 10.0)
         check_interval("scene.flight_height", self.flight_height, 0.3, 100.0)
         check_range("scene.ceiling", self.ceiling, self.flight_height[1] + 0.5, 1000.0)
+        if self.side_walls and self.kind == "corridor":
+            raise ConfigError("scene.side_walls applies to cluttered and forest scenes (the corridor has its walls)")
         if self.kind == "forest" and math.sqrt(self.sparsity) < 2 * self.tree_radius[1] + 0.2:
             raise ConfigError(f"scene.sparsity={self.sparsity} is too dense for trees of radius {self.tree_radius[1]}")
 
@@ -119,14 +126,73 @@ class Scene:
         return self.sdf(points) <= 0
 
 
-def generate_scene(cfg: SceneConfig, n: int, generator: torch.Generator, device: torch.device) -> Scene:
-    """Sample ``n`` scenes of ``cfg.kind``; deterministic given the generator state."""
+def generate_scene(
+    cfg: SceneConfig, n: int, generator: torch.Generator, device: torch.device, obstacle_fraction: float = 1.0
+) -> Scene:
+    """Sample ``n`` scenes of ``cfg.kind``; deterministic given the generator state. With ``obstacle_fraction`` < 1
+    (a curriculum's thinner scenes) each obstacle is kept with that probability; walls always stay."""
+    check_range("obstacle_fraction", obstacle_fraction, 0.0, 1.0)
     sampler = _Sampler(generator, device)
-    if cfg.kind == "cluttered":
-        return _cluttered(cfg, n, sampler)
-    if cfg.kind == "forest":
-        return _forest(cfg, n, sampler)
-    return _corridor(cfg, n, sampler)
+    generate = {"cluttered": _cluttered, "forest": _forest, "corridor": _corridor}[cfg.kind]
+    scene = generate(cfg, n, sampler)
+    if obstacle_fraction < 1.0:
+        for family in scene.families:
+            family.mask &= torch.rand(family.mask.shape, generator=generator, device=device) < obstacle_fraction
+    walls = _corridor_walls(n, device) if cfg.kind == "corridor" else _side_walls(scene) if cfg.side_walls else None
+    if walls is not None:
+        scene.boxes = _with_walls(scene.boxes, *walls)
+    return scene
+
+
+WALL_THICKNESS = 0.2
+
+
+def _corridor_walls(n: int, device: torch.device) -> tuple[Tensor, Tensor]:
+    """The corridor's fixed structure: two side walls and a ceiling, slightly longer than the corridor (centres and
+    half extents [n, 3, 3])."""
+    length, half_w, height, half_t = CORRIDOR_LENGTH, CORRIDOR_WIDTH / 2, CORRIDOR_HEIGHT, WALL_THICKNESS / 2
+    center = torch.tensor(
+        [
+            [length / 2, half_w + half_t, height / 2],
+            [length / 2, -half_w - half_t, height / 2],
+            [length / 2, 0.0, height + half_t],
+        ],
+        device=device,
+    )
+    half = torch.tensor(
+        [
+            [length / 2 + 4, half_t, height / 2 + 0.2],
+            [length / 2 + 4, half_t, height / 2 + 0.2],
+            [length / 2 + 4, half_w + 0.2, half_t],
+        ],
+        device=device,
+    )
+    return center.expand(n, 3, 3), half.expand(n, 3, 3)
+
+
+def _side_walls(scene: Scene) -> tuple[Tensor, Tensor]:
+    """Two walls filling the outer ``WALL_THICKNESS`` of the arena's lateral extent over its whole length and height
+    (centres and half extents [n, 2, 3])."""
+    low, high = scene.arena_low, scene.arena_high  # [n, 3]
+    middle, half = (low + high) / 2, (high - low) / 2
+    half_t = WALL_THICKNESS / 2
+    centers, halves = [], []
+    for y in (low[:, 1] + half_t, high[:, 1] - half_t):
+        centers.append(torch.stack([middle[:, 0], y, middle[:, 2]], -1))
+        halves.append(torch.stack([half[:, 0], torch.full_like(y, half_t), half[:, 2]], -1))
+    return torch.stack(centers, 1), torch.stack(halves, 1)
+
+
+def _with_walls(boxes: Boxes, center: Tensor, half_extent: Tensor) -> Boxes:
+    """``boxes`` followed by axis-aligned walls (``center``, ``half_extent``: [n, W, 3]), always present."""
+    n, n_walls = center.shape[:2]
+    eye = torch.eye(3, device=center.device).expand(n, n_walls, 3, 3)
+    return Boxes(
+        torch.cat([boxes.center, center], 1),
+        torch.cat([boxes.half_extent, half_extent], 1),
+        torch.cat([boxes.rotation, eye], 1),
+        torch.cat([boxes.mask, torch.ones(n, n_walls, dtype=torch.bool, device=center.device)], 1),
+    )
 
 
 class _Sampler:
@@ -232,30 +298,7 @@ def _corridor(cfg: SceneConfig, n: int, s: _Sampler) -> Scene:
     box_rot = euler_to_matrix(s.zeros(n, n_slots), s.zeros(n, n_slots), s.uniform(-math.pi, math.pi, n, n_slots))
     box_center = torch.stack([along, lateral, s.zeros(n, n_slots) + height / 2], -1)
 
-    # Fixed structure: two side walls and a ceiling, 0.2 m thick, slightly longer than the corridor.
-    wall_center = torch.tensor(
-        [
-            [length / 2, half_w + 0.1, height / 2],
-            [length / 2, -half_w - 0.1, height / 2],
-            [length / 2, 0.0, height + 0.1],
-        ],
-        device=s.device,
-    )
-    wall_half = torch.tensor(
-        [
-            [length / 2 + 4, 0.1, height / 2 + 0.2],
-            [length / 2 + 4, 0.1, height / 2 + 0.2],
-            [length / 2 + 4, half_w + 0.2, 0.1],
-        ],
-        device=s.device,
-    )
-    eye = torch.eye(3, device=s.device)
-    boxes = Boxes(
-        torch.cat([wall_center.expand(n, 3, 3), box_center], 1),
-        torch.cat([wall_half.expand(n, 3, 3), box_half], 1),
-        torch.cat([eye.expand(n, 3, 3, 3), box_rot], 1),
-        torch.cat([torch.ones(n, 3, dtype=torch.bool, device=s.device), present & is_box], 1),
-    )
+    boxes = Boxes(box_center, box_half, box_rot, present & is_box)
     cyl_z = torch.stack([s.zeros(n, n_slots), s.zeros(n, n_slots) + height], -1)
     cylinders = Cylinders(torch.stack([along, lateral], -1), s.uniform(0.2, 0.4, n, n_slots), cyl_z, present & ~is_box)
     start = torch.stack([s.zeros(n), s.zeros(n), s.zeros(n) + 1.5], -1)

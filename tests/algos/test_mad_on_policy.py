@@ -82,17 +82,18 @@ def test_online_mad_needs_grid_maps():
 MAD_ALONGSIDE = ["env.n_envs=32", "mad.replay_ratio=0.1", "mad.prefill=4096"]
 
 
-@pytest.mark.learning(minutes=2)
+@pytest.mark.learning(minutes=3)
 def test_mad_shac_learns_to_approach_a_near_target(tmp_path, trivial_task, learning_seed, learning_record):
     """SHAC's trivial-task test with the actor on MAD's features trained online: from hovering until the time-out
-    (4.48 m from the target) to approaching it, ~80 s on one core. Sweep (seeds 0-7, 131 k env steps): final
-    distance 0.59 / 0.47 / 1.10 / 1.61 / 0.85 / 1.40 / 0.58 / 0.47 m (asserted < 1.79), no crash; arrivals 2-16 of
-    16 (at 65 k env steps seeds 6 and 7 arrived in 4 and 0 of 16, so arrival is not asserted)."""
+    (4.48 m from the target) to approaching it, ~2 min on one core. Sweep (seeds 0-7, 197 k env steps): final
+    distance 0.47 / 0.44 / 0.60 / 0.69 / 0.47 / 0.93 / 1.46 / 0.52 m (asserted < 1.79), collisions 0-6 %
+    (asserted <= 12.5 %), arrivals 7-16 of 16 (not asserted). At 131 k env steps seed 2 still hovered (2.76 m) and
+    seed 3 crashed in 6 of 16 episodes."""
     overrides = [
         *trivial_task.overrides,
         *trivial_task.seeded(learning_seed),
         *MAD_ALONGSIDE,
-        "env_steps=131072",
+        "env_steps=196608",
         "agent.horizon=32",
         "agent.actor_lr=3e-4",
     ]

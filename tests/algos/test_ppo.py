@@ -122,6 +122,9 @@ def test_cli_train_ppo(tmp_path, capsys):
     args = ["eval", f"{run}/checkpoint.pt", "--scene", "cluttered", "--episodes", "2", "--out", str(out)]
     assert main([*args, "--obstacles", "0"]) == 0
     assert json.loads(out.read_text())["obstacles"] == 0
+    assert json.loads(out.read_text())["side_walls"] is False  # the run's
+    assert main([*args, "--side-walls", "on"]) == 0
+    assert json.loads(out.read_text())["side_walls"] is True
     capsys.readouterr()
     assert main([*args, "--obstacles", "-1"]) == 2
     assert "scene.n_obstacles=-1" in capsys.readouterr().err

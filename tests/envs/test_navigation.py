@@ -297,6 +297,55 @@ def test_side_margin_sets_the_free_arena_beside_the_obstacles(kind, margin):
         SceneConfig(side_margin=-1.0)
 
 
+@pytest.mark.parametrize("kind", ["cluttered", "forest"])
+def test_side_walls_fill_the_arena_edges_and_survive_thinning(kind):
+    """``side_walls``: two always-present boxes fill the outer 0.2 m of the arena's lateral extent over its length
+    and height (solid at the edge, 0.1 m away 0.3 m in); the obstacles are those of the scene without walls, and a
+    curriculum's thinning (fraction 0) removes every obstacle but never a wall, nor the corridor's structure."""
+    cfg = SceneConfig(kind=kind, side_margin=0.0, side_walls=True)
+    scene = generate_scene(cfg, 3, torch.Generator().manual_seed(5), CPU)
+    plain = generate_scene(dataclasses.replace(cfg, side_walls=False), 3, torch.Generator().manual_seed(5), CPU)
+    assert scene.boxes.count == plain.boxes.count + 2 and scene.boxes.mask[:, -2:].all()
+    assert torch.equal(scene.boxes.mask[:, :-2], plain.boxes.mask)
+    low, high = scene.arena_low, scene.arena_high
+    box = scene.boxes
+    walls = Boxes(box.center[:, -2:], box.half_extent[:, -2:], box.rotation[:, -2:], box.mask[:, -2:])
+    for x in (0.3, 0.5, 0.9):  # along the whole arena, ground to ceiling
+        along = low[:, 0] + x * (high[:, 0] - low[:, 0])
+        for z in (0.05, 0.5 * high[0, 2], high[0, 2] - 0.05):
+            edge = torch.stack([along, high[:, 1] - 0.05, torch.full_like(along, z)], -1)
+            inside = torch.stack([along, low[:, 1] + 0.3, torch.full_like(along, z)], -1)
+            assert (walls.sdf(edge[:, None]).amin(-1) < 0).all()
+            torch.testing.assert_close(walls.sdf(inside[:, None]).amin(-1)[:, 0], torch.full((3,), 0.1))
+    thinned = generate_scene(cfg, 3, torch.Generator().manual_seed(5), CPU, obstacle_fraction=0.0)
+    assert thinned.boxes.mask.sum().item() == 3 * 2
+    assert not thinned.spheres.mask.any() and not thinned.cylinders.mask.any()
+    corridor = generate_scene(SceneConfig(kind="corridor"), 3, torch.Generator().manual_seed(5), CPU, 0.0)
+    assert corridor.boxes.mask.sum().item() == 3 * 3 and corridor.boxes.mask[:, -3:].all()
+    with pytest.raises(ConfigError, match=r"scene\.side_walls"):
+        SceneConfig(kind="corridor", side_walls=True)
+    with pytest.raises(ConfigError, match=r"obstacle_fraction"):
+        generate_scene(cfg, 1, torch.Generator(), CPU, obstacle_fraction=1.5)
+
+
+def test_side_walls_turn_a_sideways_drift_into_a_collision():
+    """Flying sideways out of a margin-free cluttered arena ends out of the arena without walls and in a collision
+    with them, on the same seeded episode."""
+    ends = {}
+    for walls in (False, True):
+        scene = SceneConfig(n_obstacles=0, side_margin=0.0, side_walls=walls)
+        env = NavigationEnv(NavigationConfig(n_envs=1, render_depth=False, seed=2, scene=scene))
+        env.reset()
+        env.state.position[0, 1] = env.scene.arena_high[0, 1] - 0.35
+        env.state.velocity[0] = torch.tensor([0.0, 4.0, 0.0])
+        for _ in range(30):
+            _, _, terminated, _, info = env.step(_hover(env))
+            if terminated.any():
+                ends[walls] = {k: bool(info["episode"][k][0]) for k in ("collision", "out_of_arena")}
+                break
+    assert ends == {False: {"collision": False, "out_of_arena": True}, True: {"collision": True, "out_of_arena": False}}
+
+
 # --------------------------------------------------------------------------------------------------- forest
 @pytest.mark.parametrize("sparsity", [10.0, 20.0, 30.0])
 def test_forest_density_and_cells(sparsity):
