@@ -6,7 +6,7 @@
     mad viz grid grids.npz --env 0 --step 40 --out grid.png --gif grid.gif
 
 Each subcommand is a pair of small functions: ``_add_<name>(subparsers)`` declares its arguments and sets
-``func`` to ``_cmd_<name>(args) -> int``; register new ones (train, eval, viz grid, viz wm, export, fly) in
+``func`` to ``_cmd_<name>(args) -> int``; register new ones (train, eval, bench, viz grid, viz wm, export, fly) in
 :func:`build_parser`. Heavy imports (torch, matplotlib) happen inside the command functions so that ``mad --help``
 stays fast. Expected failures (:class:`~mad.config.ConfigError`, ``ValueError``, ``FileNotFoundError``) print
 ``error: <message>`` to stderr and exit with code 2, like argparse's own usage errors.
@@ -62,6 +62,11 @@ def build_parser() -> argparse.ArgumentParser:
     _add_slim(commands)
     _add_export(commands)
     _add_fly(commands)
+    bench = commands.add_parser(
+        "bench", help="the paper's navigation benchmarks", description="The paper's navigation benchmarks."
+    )
+    bench_commands = bench.add_subparsers(dest="bench_command", required=True, metavar="BENCHMARK")
+    _add_bench_forest(bench_commands)
     viz = commands.add_parser("viz", help="figures of saved results", description="Figures of saved results.")
     viz_commands = viz.add_subparsers(dest="viz_command", required=True, metavar="WHAT")
     _add_viz_rollout(viz_commands)
@@ -493,6 +498,72 @@ def _cmd_plot(args: argparse.Namespace) -> int:
     metrics = args.metric or ["episode/success", "episode/return"]
     path = learning_curves_figure(args.run_dirs, args.out, metrics, args.x, args.smooth)
     print(_json({"figure": str(path), "runs": args.run_dirs, "metrics": metrics}))
+    return 0
+
+
+# ----------------------------------------------------------------------------------------------------- bench
+def _add_bench_forest(commands) -> None:
+    p = commands.add_parser(
+        "forest",
+        help="forest sparsity x desired speed grid (paper Fig. 11)",
+        description="Fly every method over the forest grid (20 seeded forests per sparsity, the same for every "
+        "method and speed; no side margin; arrival rule), one JSON per cell under OUT/forest/<method>/ (cells "
+        "already there are skipped), then print the success table and draw OUT/forest_success.png and "
+        "OUT/forest_speed.png from all the cells under OUT. With no CHECKPOINT only the table and figures are redone.",
+    )
+    p.add_argument("methods", nargs="*", metavar="CHECKPOINT", help="agents to fly (trainer or slim checkpoints)")
+    p.add_argument("--out", required=True, metavar="DIR", help="benchmark folder (cells, figures)")
+    p.add_argument("--name", nargs="+", help="one name per CHECKPOINT (default: the file's stem)")
+    p.add_argument("--sparsity", type=float, nargs="+", help="m^2 per tree (default: 10 15 20 25 30)")
+    p.add_argument("--speed", type=float, nargs="+", help="desired max speeds in m/s (default: 5 6 7 8 9 10)")
+    p.add_argument("--scenes", type=int, default=20, help="episodes per cell (default: %(default)s)")
+    p.add_argument(
+        "--latent", choices=("mode", "sample"), help="agents on a world model act on the latent mode or a sample"
+    )
+    p.add_argument("--force", action="store_true", help="fly cells again even if their JSON exists")
+    p.set_defaults(func=_cmd_bench_forest)
+
+
+def _bench_methods(args: argparse.Namespace) -> list:
+    """The :class:`~mad.eval.benchmarks.Method` of each checkpoint argument."""
+    from pathlib import Path
+
+    from mad.algos.checkpoints import load_agent, load_run
+    from mad.eval.benchmarks import Method
+
+    names = args.name or [Path(path).stem for path in args.methods]
+    if len(names) != len(args.methods):
+        raise ValueError(f"--name: {len(names)} names for {len(args.methods)} checkpoints; give one per checkpoint")
+    methods = []
+    for name, path in zip(names, args.methods, strict=True):
+        latent = args.latent if load_run(path)[0]["kind"] not in ("ppo", "shac") else None
+        policy, cfg = load_agent(path, latent=latent)
+        source = {"checkpoint": str(path), **({"latent": latent} if latent else {})}
+        methods.append(Method(name, policy, cfg.env, source))
+    return methods
+
+
+def _cmd_bench_forest(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from mad.eval.benchmark_plots import plot_forest_speed, plot_forest_success
+    from mad.eval.benchmarks import FOREST_SPARSITIES, FOREST_SPEEDS, load_cells, run_forest, table
+
+    out = Path(args.out)
+    if args.methods:
+        run_forest(
+            _bench_methods(args), out, args.sparsity or FOREST_SPARSITIES, args.speed or FOREST_SPEEDS,
+            args.scenes, force=args.force,
+        )  # fmt: skip
+    records = load_cells(out, "forest")
+    if not records:
+        raise FileNotFoundError(f"{out}: no forest cells (give checkpoints to fly)")
+    print(table(records))
+    figures = [
+        plot_forest_success(records, out / "forest_success.png"),
+        plot_forest_speed(records, out / "forest_speed.png"),
+    ]
+    print(_json({"cells": len(records), "figures": [str(path) for path in figures]}))
     return 0
 
 

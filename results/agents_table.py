@@ -17,6 +17,11 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 ROWS = [  # folder, note shown beside it (the README's order)
     ("ppo-cpu-curriculum-s0", "curriculum, progress 0.1; `pretrained/ppo-cpu.pt`"),
+    ("ppo-cpu-curriculum-s1", "the same, seed 1"),
+    (
+        "mad-ppo-cpu-frozen-curriculum-s0",
+        "the same recipe on the frozen `pretrained/mad-wm-cpu.pt`; `pretrained/mad-ppo-cpu.pt`; latent mode; sampled",
+    ),
     ("ppo-cpu-30min-floor", "seed 0"),
     ("ppo-cpu-30min-floor-seed1", ""),
     ("shac-cpu-30min-margin0", ""),

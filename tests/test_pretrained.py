@@ -79,3 +79,18 @@ def test_shipped_ppo_agent_loads_with_weights_only_and_reaches_targets():
     scene = dataclasses.replace(cfg.env.scene, kind="cluttered", side_margin=0.0)
     scores = evaluate_policy(dataclasses.replace(cfg.env, scene=scene, seed=12345), policy, episodes=4)
     assert scores["success_rate"] >= 0.5
+
+
+def test_shipped_mad_ppo_agent_carries_its_frozen_world_model_and_reaches_targets():
+    """``pretrained/mad-ppo-cpu.pt``: PPO on the frozen ``mad-wm-cpu.pt``; the slim checkpoint holds that world
+    model's weights (it does not depend on the file it was trained from) and, on sampled latents, reaches the target
+    through the margin-free cluttered scene in some of 4 held-out episodes (58 % of 64)."""
+    path = PRETRAINED.with_name("mad-ppo-cpu.pt")
+    payload = torch.load(path, map_location="cpu", weights_only=True)
+    assert payload["kind"] == "mad-ppo" and payload["slim"] and path.stat().st_size < 12 * 2**20
+    shipped = torch.load(WORLD_MODEL, map_location="cpu", weights_only=True)["model"]
+    assert all(torch.equal(v.float(), shipped[k].float()) for k, v in payload["mad"]["model"].items())
+    policy, cfg = load_agent(path, latent="sample")
+    scene = dataclasses.replace(cfg.env.scene, kind="cluttered", side_margin=0.0)
+    scores = evaluate_policy(dataclasses.replace(cfg.env, scene=scene, seed=12345), policy, episodes=4)
+    assert scores["success_rate"] >= 0.25

@@ -68,8 +68,14 @@ def _evaluate(env: NavigationEnv, policy: Callable[[NavigationEnv], Policy], epi
                 break
     if not counted.all():
         raise RuntimeError(f"{int((~counted).sum())} episodes did not end within {limit} steps (episode_time)")
+    return episode_scores(records)
+
+
+def episode_scores(records: dict[str, torch.Tensor]) -> dict[str, float]:
+    """The scores of :func:`evaluate_policy` from per-episode records [episodes] (the env's ``info["episode"]``
+    fields: outcome flags, return, length, mean and peak speed, path length, final distance, time, arrival time)."""
     success = records["success"].bool()
-    out = {"episodes": float(episodes)}
+    out = {"episodes": float(success.numel())}
     out.update({f"{name}_rate": float(records[name].mean()) for name in OUTCOMES})
     out["return"] = float(records["return"].mean())
     out["reward_per_step"] = float((records["return"] / records["length"].clamp_min(1)).mean())

@@ -128,6 +128,12 @@ def test_cli_train_ppo(tmp_path, capsys):
     capsys.readouterr()
     assert main([*args, "--obstacles", "-1"]) == 2
     assert "scene.n_obstacles=-1" in capsys.readouterr().err
+    # mad bench forest on the checkpoint: one cell, its JSON and the figures
+    bench = ["bench", "forest", f"{run}/checkpoint.pt", "--out", str(tmp_path / "bench"), "--sparsity", "30"]
+    assert main([*bench, "--speed", "5", "--scenes", "2"]) == 0
+    cell = json.loads((tmp_path / "bench" / "forest" / "checkpoint" / "sparsity30_speed5.json").read_text())
+    assert cell["scenes"] == 2 and cell["checkpoint"].endswith("checkpoint.pt")
+    assert (tmp_path / "bench" / "forest_success.png").is_file()
 
 
 @pytest.mark.learning
