@@ -22,6 +22,7 @@ ROWS = [  # folder, note shown beside it (the README's order)
         "mad-ppo-cpu-frozen-curriculum-s0",
         "the same recipe on the frozen `pretrained/mad-wm-cpu.pt`; `pretrained/mad-ppo-cpu.pt`; latent mode; sampled",
     ),
+    ("mad-ppo-cpu-frozen-curriculum-s1", "the same, seed 1; latent mode; sampled"),
     ("ppo-cpu-30min-floor", "seed 0"),
     ("ppo-cpu-30min-floor-seed1", ""),
     ("shac-cpu-30min-margin0", ""),
@@ -41,7 +42,12 @@ ROWS = [  # folder, note shown beside it (the README's order)
     (
         "mad-dreamer-cpu-curriculum-s0",
         "the faster preset, curriculum, progress 0.1, `exit=5`, from `mad-wm-cpu-target.pt`; its 59-minute "
-        "checkpoint (about 28 of the minutes paused), `pretrained/mad-dreamer-cpu.pt`; latent mode; sampled",
+        "checkpoint (about 28 of the minutes paused); latent mode; sampled",
+    ),
+    (
+        "mad-dreamer-cpu-walls-curriculum-s0",
+        "the same with visible side walls in training (evaluated without them); its 60-minute checkpoint, "
+        "`pretrained/mad-dreamer-cpu.pt`; latent mode; sampled",
     ),
 ]
 OUTCOMES = ("success_rate", "collision_rate", "out_of_arena_rate", "time_out_rate")
