@@ -16,13 +16,13 @@ from mad.eval.plots import save_figure
 
 
 def _grid(records: list[dict], method: str, key: str) -> tuple[list[float], list[float], np.ndarray]:
-    """``key`` of ``method``'s cells as [sparsity, speed] (NaN where a cell is missing or has no value)."""
-    mine = [r for r in records if r["method"] == method]
-    sparsities = sorted({r["sparsity"] for r in mine})
-    speeds = sorted({r["speed"] for r in mine})
+    """``key`` of ``method``'s cells as [sparsity, speed] over every method's axes, so that a grid still being
+    filled shows its missing cells blank (NaN where a cell is missing or has no value)."""
+    sparsities = sorted({r["sparsity"] for r in records})
+    speeds = sorted({r["speed"] for r in records})
     values = np.full((len(sparsities), len(speeds)), np.nan)
-    for r in mine:
-        if r.get(key) is not None:
+    for r in records:
+        if r["method"] == method and r.get(key) is not None:
             values[sparsities.index(r["sparsity"]), speeds.index(r["speed"])] = r[key]
     return sparsities, speeds, values
 
