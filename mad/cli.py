@@ -15,12 +15,11 @@ stays fast. Expected failures (:class:`~mad.config.ConfigError`, ``ValueError``,
 from __future__ import annotations
 
 import argparse
-import json
-import math
 import sys
 from collections.abc import Sequence
 
 from mad.config import ConfigError
+from mad.utils.io import strict_json as _json  # a command's result: NaN becomes null
 
 EXIT_USAGE = 2
 SCENES = ("cluttered", "forest", "corridor")
@@ -32,22 +31,6 @@ POLICIES = (
     "explore",
 )  # mirrors mad.envs.policies.POLICIES (kept here for a torch-free --help)
 SUCCESS_RULES = ("arrival", "hold")  # mirrors mad.envs.navigation.SUCCESS_RULES
-
-
-def _json(value) -> str:
-    """Strict JSON of a command's result: non-finite numbers (e.g. the completion time of an agent that never
-    arrived) become ``null``, which every JSON reader accepts, where ``NaN`` is not JSON."""
-
-    def clean(item):
-        if isinstance(item, float) and not math.isfinite(item):
-            return None
-        if isinstance(item, dict):
-            return {key: clean(v) for key, v in item.items()}
-        if isinstance(item, (list, tuple)):
-            return [clean(v) for v in item]
-        return item
-
-    return json.dumps(clean(value), allow_nan=False)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -528,7 +511,7 @@ def _bench_methods(args: argparse.Namespace) -> list:
     """The :class:`~mad.eval.benchmarks.Method` of each checkpoint argument."""
     from pathlib import Path
 
-    from mad.algos.checkpoints import load_agent, load_run
+    from mad.algos.checkpoints import DEPTH_AGENTS, load_agent, load_run
     from mad.eval.benchmarks import Method
 
     names = args.name or [Path(path).stem for path in args.methods]
@@ -536,7 +519,7 @@ def _bench_methods(args: argparse.Namespace) -> list:
         raise ValueError(f"--name: {len(names)} names for {len(args.methods)} checkpoints; give one per checkpoint")
     methods = []
     for name, path in zip(names, args.methods, strict=True):
-        latent = args.latent if load_run(path)[0]["kind"] not in ("ppo", "shac") else None
+        latent = args.latent if load_run(path)[0]["kind"] not in DEPTH_AGENTS else None
         policy, cfg = load_agent(path, latent=latent)
         source = {"checkpoint": str(path), **({"latent": latent} if latent else {})}
         methods.append(Method(name, policy, cfg.env, source))

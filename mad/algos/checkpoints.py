@@ -29,6 +29,7 @@ CONFIGS = {
     "mad-ppo": MADPPOTrainConfig,
     "mad-shac": MADSHACTrainConfig,
 }
+DEPTH_AGENTS = ("ppo", "shac")  # kinds whose actor reads the depth image (no latent state)
 
 
 def load_run(path: str | Path, device: torch.device | str = "cpu") -> tuple[dict, WorldModelTrainConfig]:
@@ -81,7 +82,7 @@ def load_agent(
     if latent is not None:
         check_choice("latent", latent, LATENTS)
     payload, cfg = load_run(path, device)
-    if payload["kind"] in ("ppo", "shac"):  # the same depth actor
+    if payload["kind"] in DEPTH_AGENTS:  # the same depth actor
         if latent is not None:
             raise ConfigError(f"latent={latent!r}: the {payload['kind']} agent of {str(path)!r} has no latent state")
 

@@ -28,6 +28,7 @@ from mad.envs.curriculum import CurriculumConfig
 from mad.envs.evaluation import evaluate_policy
 from mad.envs.navigation import NavigationConfig, NavigationEnv
 from mad.envs.policies import Policy
+from mad.utils.io import atomic_write, strict_json
 
 FOREST_SPARSITIES = (10.0, 15.0, 20.0, 25.0, 30.0)
 FOREST_SPEEDS = (5.0, 6.0, 7.0, 8.0, 9.0, 10.0)
@@ -91,9 +92,9 @@ def run_forest(
         scores = evaluate_policy(env_cfg, method.policy, scenes, progress=False)
         record = {"benchmark": "forest", "method": method.name, **method.source, "sparsity": sparsity,
                   "speed": speed, "scenes": scenes, "seed": env_cfg.seed, **scores}  # fmt: skip
+        data = (strict_json(record, indent=1) + "\n").encode()  # written atomically: a cell is whole or absent
         path = cell_path(out_dir, "forest", method.name, sparsity, speed)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        _write_json(path, record)
+        atomic_write(path, lambda f, data=data: f.write(data))
     return [json.loads(cell_path(out_dir, "forest", m.name, s, v).read_text()) for m, s, v in cells]
 
 
@@ -125,18 +126,6 @@ def _format(value: float | None, key: str) -> str:
     if value is None or (isinstance(value, float) and math.isnan(value)):
         return "-"
     return f"{100 * value:.0f}" if key.endswith("_rate") else f"{value:.2f}"
-
-
-def _write_json(path: Path, record: dict) -> None:
-    """Strict JSON (NaN -> null), written to a temporary file and renamed: a cell is whole or absent."""
-
-    def clean(item):
-        return None if isinstance(item, float) and not math.isfinite(item) else item
-
-    text = json.dumps({k: clean(v) for k, v in record.items()}, allow_nan=False, indent=1)
-    partial = path.with_suffix(".json.partial")
-    partial.write_text(text + "\n")
-    partial.replace(path)
 
 
 def _disabled(progress: bool | None) -> bool | None:

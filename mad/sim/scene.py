@@ -138,9 +138,10 @@ def generate_scene(
     if obstacle_fraction < 1.0:
         for family in scene.families:
             family.mask &= torch.rand(family.mask.shape, generator=generator, device=device) < obstacle_fraction
-    walls = _corridor_walls(n, device) if cfg.kind == "corridor" else _side_walls(scene) if cfg.side_walls else None
-    if walls is not None:
-        scene.boxes = _with_walls(scene.boxes, *walls)
+    if cfg.kind == "corridor":
+        scene.boxes = _with_walls(scene.boxes, *_corridor_walls(n, device))
+    elif cfg.side_walls:
+        scene.boxes = _with_walls(scene.boxes, *_side_walls(scene))
     return scene
 
 

@@ -1,7 +1,10 @@
-"""Atomic file writes: readers never see a partial file, and a crash mid-write leaves the old file intact."""
+"""Atomic file writes (readers never see a partial file, and a crash mid-write leaves the old file intact) and
+strict JSON."""
 
 from __future__ import annotations
 
+import json
+import math
 import os
 import tempfile
 from collections.abc import Callable
@@ -32,3 +35,19 @@ def _umask() -> int:
     mask = os.umask(0)
     os.umask(mask)
     return mask
+
+
+def strict_json(value, indent: int | None = None) -> str:
+    """JSON of ``value`` in which non-finite numbers (e.g. the completion time of an agent that never arrived)
+    become ``null``, which every JSON reader accepts, where ``NaN`` is not JSON."""
+
+    def clean(item):
+        if isinstance(item, float) and not math.isfinite(item):
+            return None
+        if isinstance(item, dict):
+            return {key: clean(v) for key, v in item.items()}
+        if isinstance(item, (list, tuple)):
+            return [clean(v) for v in item]
+        return item
+
+    return json.dumps(clean(value), allow_nan=False, indent=indent)
