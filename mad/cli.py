@@ -6,7 +6,7 @@
     mad viz grid grids.npz --env 0 --step 40 --out grid.png --gif grid.gif
 
 Each subcommand is a pair of small functions: ``_add_<name>(subparsers)`` declares its arguments and sets
-``func`` to ``_cmd_<name>(args) -> int``; register new ones (train, eval, bench, viz grid, viz wm, export, fly) in
+``func`` to ``_cmd_<name>(args) -> int``; register new ones (train, eval, bench, report, viz, export, fly) in
 :func:`build_parser`. Heavy imports (torch, matplotlib) happen inside the command functions so that ``mad --help``
 stays fast. Expected failures (:class:`~mad.config.ConfigError`, ``ValueError``, ``FileNotFoundError``) print
 ``error: <message>`` to stderr and exit with code 2, like argparse's own usage errors.
@@ -49,7 +49,9 @@ def build_parser() -> argparse.ArgumentParser:
         "bench", help="the paper's navigation benchmarks", description="The paper's navigation benchmarks."
     )
     bench_commands = bench.add_subparsers(dest="bench_command", required=True, metavar="BENCHMARK")
-    _add_bench_forest(bench_commands)
+    for benchmark in BENCH:
+        _add_bench(bench_commands, benchmark)
+    _add_report(commands)
     viz = commands.add_parser("viz", help="figures of saved results", description="Figures of saved results.")
     viz_commands = viz.add_subparsers(dest="viz_command", required=True, metavar="WHAT")
     _add_viz_rollout(viz_commands)
@@ -485,40 +487,68 @@ def _cmd_plot(args: argparse.Namespace) -> int:
 
 
 # ----------------------------------------------------------------------------------------------------- bench
-def _add_bench_forest(commands) -> None:
+BENCH = {  # help and grid axes of each benchmark (mad.eval.benchmarks.BENCHMARKS; kept here so --help stays light)
+    "forest": ("forest sparsity x desired speed grid (paper Fig. 11)", ("sparsity", "speed")),
+    "corridor": ("5 m x 40 m corridor at several desired speeds (paper Fig. 12)", ("speed",)),
+    "dynamic": ("open arena crossed by walking obstacles (paper Fig. 13)", ("walkers",)),
+}
+BENCH_AXES = {  # the help of each axis flag
+    "sparsity": "m^2 per tree (default: 10 15 20 25 30)",
+    "speed": "desired max speeds in m/s (forest default: 5 6 7 8 9 10; corridor: 5 7 10)",
+    "walkers": "numbers of walking obstacles (default: 4 8 16)",
+}
+
+
+def _add_bench(commands, benchmark: str) -> None:
+    summary, axes = BENCH[benchmark]
     p = commands.add_parser(
-        "forest",
-        help="forest sparsity x desired speed grid (paper Fig. 11)",
-        description="Fly every method over the forest grid (20 seeded forests per sparsity, the same for every "
-        "method and speed; no side margin; arrival rule), one JSON per cell under OUT/forest/<method>/ (cells "
-        "already there are skipped), then print the success table and draw OUT/forest_success.png and "
-        "OUT/forest_speed.png from all the cells under OUT. With no CHECKPOINT only the table and figures are redone.",
+        benchmark,
+        help=summary,
+        description=f"Fly every method over the {benchmark} grid ({summary}; 20 seeded scenes per cell, "
+        "the same for every method; arrival rule), one JSON per cell under OUT/<benchmark>/<method>/ (cells already "
+        "there are skipped), then print the tables and draw the figures from all the cells under OUT. A METHOD is "
+        "a checkpoint (trainer or slim) or planner:privileged / planner:depth. With no METHOD only the tables and "
+        "figures are redone.",
     )
-    p.add_argument("methods", nargs="*", metavar="CHECKPOINT", help="agents to fly (trainer or slim checkpoints)")
+    p.add_argument("methods", nargs="*", metavar="METHOD", help="checkpoints or planner:NAME to fly")
     p.add_argument("--out", required=True, metavar="DIR", help="benchmark folder (cells, figures)")
-    p.add_argument("--name", nargs="+", help="one name per CHECKPOINT (default: the file's stem)")
-    p.add_argument("--sparsity", type=float, nargs="+", help="m^2 per tree (default: 10 15 20 25 30)")
-    p.add_argument("--speed", type=float, nargs="+", help="desired max speeds in m/s (default: 5 6 7 8 9 10)")
+    p.add_argument("--name", nargs="+", help="one name per METHOD (default: the file's stem, NAME-planner)")
+    for axis in axes:
+        p.add_argument(f"--{axis}", type=float, nargs="+", help=BENCH_AXES[axis])
     p.add_argument("--scenes", type=int, default=20, help="episodes per cell (default: %(default)s)")
     p.add_argument(
         "--latent", choices=("mode", "sample"), help="agents on a world model act on the latent mode or a sample"
     )
     p.add_argument("--force", action="store_true", help="fly cells again even if their JSON exists")
-    p.set_defaults(func=_cmd_bench_forest)
+    p.set_defaults(func=_cmd_bench, benchmark=benchmark)
 
 
 def _bench_methods(args: argparse.Namespace) -> list:
-    """The :class:`~mad.eval.benchmarks.Method` of each checkpoint argument."""
+    """The :class:`~mad.eval.benchmarks.Method` of each METHOD argument."""
     from pathlib import Path
 
     from mad.algos.checkpoints import DEPTH_AGENTS, load_agent, load_run
+    from mad.config import to_dict
+    from mad.envs.navigation import NavigationConfig
     from mad.eval.benchmarks import Method
+    from mad.planners.policies import PLANNERS, make_planner
+    from mad.planners.primitives import PlannerConfig
 
-    names = args.name or [Path(path).stem for path in args.methods]
+    planners = [m.removeprefix("planner:") if m.startswith("planner:") else None for m in args.methods]
+    names = args.name or [
+        f"{planner}-planner" if planner else Path(path).stem
+        for planner, path in zip(planners, args.methods, strict=True)
+    ]
     if len(names) != len(args.methods):
-        raise ValueError(f"--name: {len(names)} names for {len(args.methods)} checkpoints; give one per checkpoint")
+        raise ValueError(f"--name: {len(names)} names for {len(args.methods)} methods; give one per method")
     methods = []
-    for name, path in zip(names, args.methods, strict=True):
+    for name, planner, path in zip(names, planners, args.methods, strict=True):
+        if planner is not None:
+            if planner not in PLANNERS:
+                raise ValueError(f"{path}: no such planner; choose planner:{' or planner:'.join(PLANNERS)}")
+            source = {"planner": planner, "planner_config": to_dict(PlannerConfig())}
+            methods.append(Method(name, make_planner(planner), NavigationConfig(), source))
+            continue
         latent = args.latent if load_run(path)[0]["kind"] not in DEPTH_AGENTS else None
         policy, cfg = load_agent(path, latent=latent)
         source = {"checkpoint": str(path), **({"latent": latent} if latent else {})}
@@ -526,27 +556,40 @@ def _bench_methods(args: argparse.Namespace) -> list:
     return methods
 
 
-def _cmd_bench_forest(args: argparse.Namespace) -> int:
+def _cmd_bench(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from mad.eval.benchmark_plots import plot_forest_speed, plot_forest_success
-    from mad.eval.benchmarks import FOREST_SPARSITIES, FOREST_SPEEDS, load_cells, run_forest, table
+    from mad.eval.benchmark_report import benchmark_figures
+    from mad.eval.benchmarks import BENCHMARKS, load_cells, run_benchmark, table
 
-    out = Path(args.out)
+    spec, out = BENCHMARKS[args.benchmark], Path(args.out)
     if args.methods:
-        run_forest(
-            _bench_methods(args), out, args.sparsity or FOREST_SPARSITIES, args.speed or FOREST_SPEEDS,
-            args.scenes, force=args.force,
-        )  # fmt: skip
-    records = load_cells(out, "forest")
+        cells = spec.cells([getattr(args, axis) for axis in spec.axes])
+        run_benchmark(args.benchmark, _bench_methods(args), out, cells, args.scenes, force=args.force)
+    records = load_cells(out, args.benchmark)
     if not records:
-        raise FileNotFoundError(f"{out}: no forest cells (give checkpoints to fly)")
+        raise FileNotFoundError(f"{out}: no {args.benchmark} cells (give methods to fly)")
     print(table(records))
-    figures = [
-        plot_forest_success(records, out / "forest_success.png"),
-        plot_forest_speed(records, out / "forest_speed.png"),
-    ]
+    figures = benchmark_figures(args.benchmark, records, out)
     print(_json({"cells": len(records), "figures": [str(path) for path in figures]}))
+    return 0
+
+
+def _add_report(commands) -> None:
+    p = commands.add_parser(
+        "report",
+        help="one Markdown page of every benchmark under a folder",
+        description="Gather every benchmark's cell JSON under DIR (mad bench ... --out DIR) into DIR/REPORT.md: "
+        "setups, tables, figures (redrawn) and the commands that reproduce them.",
+    )
+    p.add_argument("out", metavar="DIR", help="benchmark folder")
+    p.set_defaults(func=_cmd_report)
+
+
+def _cmd_report(args: argparse.Namespace) -> int:
+    from mad.eval.benchmark_report import write_report
+
+    print(_json({"report": str(write_report(args.out))}))
     return 0
 
 

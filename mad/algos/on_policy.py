@@ -29,7 +29,7 @@ class OnPolicyTrainConfig:
     seed: int = 0
     env_steps: int = 1_000_000
     checkpoint_minutes: float = 10.0
-    time_limit_minutes: float = 0.0  # stop (checkpoint) after this much wall time; 0: no limit
+    time_limit_minutes: float = 0.0  # stop (checkpoint) once the run, resumed calls included, trained this long
     log_every: int = 1  # iterations between metric records
     tensorboard: bool = True
 

@@ -47,14 +47,17 @@ def prepare_run_dir(run_dir: str | Path, cfg, resume: bool) -> Path:
 
 
 class RunClock:
-    """Wall time of one ``train()`` call: the time limit, the checkpoint cadence and the throughput figures, with
-    the seconds of the runs it resumed carried in ``seconds_before`` (a checkpoint stores :meth:`train_seconds`)."""
+    """Wall time of a run: the time limit, the checkpoint cadence and the throughput figures, with the seconds of the
+    calls it resumed carried in ``seconds_before`` (a checkpoint stores :meth:`train_seconds`). The time limit is the
+    run's whole budget: a resumed run stops once its training seconds, the earlier calls' included, reach it (so a
+    run killed and resumed trains as long as one that was not; extend it with a larger ``time_limit_minutes``)."""
 
     def __init__(
         self, time_limit_minutes: float, checkpoint_minutes: float, env_steps: int, updates: int, seconds_before: float
     ):
         self.started = self.last_checkpoint = time.monotonic()
-        self.deadline = self.started + 60.0 * time_limit_minutes if time_limit_minutes else math.inf
+        budget_left = 60.0 * time_limit_minutes - seconds_before
+        self.deadline = self.started + budget_left if time_limit_minutes else math.inf
         self.checkpoint_seconds = 60.0 * checkpoint_minutes
         self.started_steps, self.started_updates, self.seconds_before = env_steps, updates, seconds_before
         self.stop_requested = False  # set by :meth:`stop_on_signal`'s handler

@@ -54,7 +54,7 @@ class WorldModelTrainConfig:
     context: int = 4  # evaluation: posterior steps before the open-loop prior rollout
     horizon: int = 16  # evaluation: prior rollout length
     checkpoint_minutes: float = 10.0
-    time_limit_minutes: float = 0.0  # stop (evaluate, checkpoint) after this much wall time; 0: no limit
+    time_limit_minutes: float = 0.0  # stop (evaluate, checkpoint) once the whole run trained this long
     log_every: int = 50  # updates between metric records
     save_replay: bool = True  # write the replay beside checkpoints (resume without losing data)
     tensorboard: bool = True

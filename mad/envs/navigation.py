@@ -170,13 +170,22 @@ def navigation_reward(
     return total, terms
 
 
+def obstacle_clearance(position: Tensor, scene: Scene) -> Tensor:
+    """Distance from ``position`` [n, 3] to the nearest obstacle surface (the ground not counted) [n]; inf without
+    any."""
+    if scene.obstacle_mask.shape[1] == 0:
+        return torch.full_like(position[:, 0], torch.inf)
+    return scene.obstacle_sdf(position[:, None])[:, 0].amin(-1)
+
+
 def outside_arena(position: Tensor, scene: Scene) -> Tensor:
     """Whether each position [n, 3] lies outside its scene's arena box [n] (bool): leaving it ends the episode."""
     return ((position < scene.arena_low) | (position > scene.arena_high)).any(-1)
 
 
 def approach_avoid(position: Tensor, velocity: Tensor, scene: Scene) -> tuple[Tensor, Tensor]:
-    """r_app and r_avoid of eq. (5)-(6), taken from the obstacle with the lowest r_app (the most dangerous)."""
+    """r_app and r_avoid of eq. (5)-(6), taken from the obstacle with the lowest r_app (the most dangerous); with
+    moving obstacles (walkers) the velocity is the drone's relative to each obstacle."""
     mask = scene.obstacle_mask
     if mask.shape[1] == 0:
         zero = torch.zeros_like(position[:, 0])
@@ -184,9 +193,11 @@ def approach_avoid(position: Tensor, velocity: Tensor, scene: Scene) -> tuple[Te
     relative = scene.obstacle_nearest(position[:, None])[:, 0] - position[:, None]  # [n, K, 3]
     distance = safe_norm(relative)
     unit = relative / distance[..., None]
-    speed_along = (velocity[:, None] * unit).sum(-1)  # v . p_rel / |p_rel|
+    obstacle_velocity = scene.obstacle_velocity()  # walkers: the velocity relative to each obstacle counts
+    velocity = velocity[:, None] if obstacle_velocity is None else velocity[:, None] - obstacle_velocity
+    speed_along = (velocity * unit).sum(-1)  # v . p_rel / |p_rel|
     v_app = speed_along[..., None] * unit
-    v_avoid = velocity[:, None] - v_app
+    v_avoid = velocity - v_app
     approaching = (speed_along > 0) & mask
     closeness = torch.exp(-distance)
     r_app = torch.where(approaching, -safe_norm(v_app) * closeness, 0.0)
@@ -285,6 +296,7 @@ class NavigationEnv:
         self.arrival_step = torch.zeros(n, dtype=torch.long, device=self.device)  # 0: not at the target yet
         self.peak_speed = torch.zeros(n, device=self.device)
         self.speed_sum = torch.zeros(n, device=self.device)
+        self.min_clearance = torch.full((n,), torch.inf, device=self.device)  # drone sphere to obstacles (m)
         self.obs: dict[str, Tensor] | None = None
 
     # ----------------------------------------------------------------------------------------- spaces
@@ -378,6 +390,8 @@ class NavigationEnv:
         if not cfg.differentiable:
             action = action.detach()
         previous = self.state
+        if self.scene.walkers is not None:  # the walkers move on: the step ends among them at their new places
+            self.scene = self.scene.at_time((self.episode_step + 1).to(self.state.position.dtype) * self.dt)
         with self._phase("physics"):
             state, reward, terms, collided, outside, arrived = self._transition(
                 previous,
@@ -407,6 +421,8 @@ class NavigationEnv:
             self.path_length += (state.position - previous.position).detach().norm(dim=-1)
             self.peak_speed = torch.maximum(self.peak_speed, speed)
             self.speed_sum += speed
+            gap = obstacle_clearance(state.position.detach(), self.scene) - cfg.drone_radius
+            self.min_clearance = torch.minimum(self.min_clearance, gap)
             self.episode_return += reward.detach()
             self.state = state
         done_ids = (terminated | truncated).nonzero()[:, 0]
@@ -457,6 +473,7 @@ class NavigationEnv:
             ),
             "peak_speed": self.peak_speed[ids].clone(),
             "mean_speed": self.speed_sum[ids] / steps.float(),
+            "min_clearance": self.min_clearance[ids].clone(),
             "max_speed": self.max_speed[ids].clone(),
             "difficulty": torch.full(ids.shape, self.curriculum.difficulty, device=self.device),
         }
@@ -515,6 +532,7 @@ class NavigationEnv:
             self.episode_step, self.episode_return, self.path_length, self.arrival_step, self.peak_speed, self.speed_sum
         ):  # fmt: skip
             buffer[ids] = 0
+        self.min_clearance[ids] = torch.inf
 
     def _observe(
         self, state: QuadState, scene: Scene, mount: Tensor, max_speed: Tensor, fresh_ids: Tensor | None = None

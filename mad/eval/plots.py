@@ -78,7 +78,7 @@ def _episode_steps(data: dict[str, np.ndarray], env: int) -> np.ndarray:
 
 
 def _draw_env(ax, data: dict[str, np.ndarray], env: int, color) -> None:
-    _draw_scene(ax, data, env)
+    draw_scene(ax, data, env)
     start, target = data["start"][env], data["target"][env]
     steps = _episode_steps(data, env)
     path = np.concatenate([data["initial_position"][env][None, :2], data["position"][steps, env, :2]])
@@ -105,7 +105,7 @@ def _draw_env(ax, data: dict[str, np.ndarray], env: int, color) -> None:
     ax.set_ylabel("y (m)")
 
 
-def _draw_scene(ax, data: dict[str, np.ndarray], row: int) -> None:
+def draw_scene(ax, data: dict[str, np.ndarray], row: int) -> None:
     """Top-down view of the scene of episode ``row``: obstacle footprints and the arena."""
     low, high = data["arena_low"][row], data["arena_high"][row]
     ceiling = float(high[2]) - 1e-3  # obstacles whose bottom is at or above the arena top are not drawn

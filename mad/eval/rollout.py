@@ -35,6 +35,7 @@ from mad.sim import dynamics
 from mad.sim.camera import Camera
 from mad.sim.dynamics import QuadState
 from mad.sim.frames import body_rotation, heading_yaw, matrix_to_quaternion, yaw_rotation
+from mad.sim.scene import Scene
 from mad.utils.io import atomic_write
 
 FORMAT_VERSION = 1
@@ -74,11 +75,9 @@ def _grid_maps(env: NavigationEnv, obs: dict[str, Tensor], ids: Tensor | None = 
     return out
 
 
-def _episode_fields(env: NavigationEnv, ids: Tensor, obs: dict[str, Tensor]) -> dict[str, np.ndarray]:
-    """What a reset samples for envs ``ids``, and their first state and observation (``initial_*``)."""
-    scene = env.scene.take(ids)
-    out = {
-        "episode_env": _np(ids).astype(np.int32),
+def scene_fields(scene: Scene) -> dict[str, np.ndarray]:
+    """The arrays of a scene (row per env) under the names of the rollout format (what the top-down plots draw)."""
+    return {
         "sphere_center": _np(scene.spheres.center),
         "sphere_radius": _np(scene.spheres.radius),
         "sphere_mask": _np(scene.spheres.mask),
@@ -95,13 +94,20 @@ def _episode_fields(env: NavigationEnv, ids: Tensor, obs: dict[str, Tensor]) -> 
         "target": _np(scene.target),
         "arena_low": _np(scene.arena_low),
         "arena_high": _np(scene.arena_high),
+    }
+
+
+def _episode_fields(env: NavigationEnv, ids: Tensor, obs: dict[str, Tensor]) -> dict[str, np.ndarray]:
+    """What a reset samples for envs ``ids``, and their first state and observation (``initial_*``)."""
+    out = {"episode_env": _np(ids).astype(np.int32), **scene_fields(env.scene.take(ids))}
+    out.update({
         "max_speed": _np(env.max_speed[ids]),
         "drag": _np(env.params.drag[ids]),
         "lag": _np(env.params.lag[ids]),
         "acc_low": _np(env.params.acc_low[ids]),
         "acc_high": _np(env.params.acc_high[ids]),
         "camera_mount_rotation": _np(env.mount[ids]),
-    }
+    })  # fmt: skip
     for key, value in _state_fields(env.state.take(ids)).items():
         out[f"initial_{key}"] = value
     out["initial_proprioception"] = _np(obs["proprioception"][ids])

@@ -15,12 +15,19 @@ ground at z = 0, start near the origin and the target along +x):
   from the ground to the ceiling, so that drifting sideways ends in a wall the camera and the maps see (a
   collision) instead of at an invisible arena limit (an exit). Walls (these and the corridor's) are never thinned
   by a curriculum's ``obstacle_fraction``.
+- ``walkers`` (any kind, an option beyond the paper's static training scenes; the paper's moving pedestrians):
+  vertical cylinders (radius ``walker_radius``, height ``walker_height``: they reach above the flight heights)
+  that walk at ``walker_speed`` through the space between start and target, half of them straight across it
+  (crossing the start-target line at a random time in the first seconds), half back and forth along a line through
+  it; see :class:`Walkers`. They are cylinders of the scene like any other (camera, grid maps, collisions, the
+  reward's obstacle terms), placed at the episode's time by :meth:`Scene.at_time`, and never thinned.
 - ``corridor``: a 5 m x 40 m corridor (walls and a 4 m ceiling as boxes) with obstacles (boxes or cylinders, up to
   1.6 m wide) at irregular spacing of 2.5-5 m along it; start at x = 0, target at x = 40.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Literal
@@ -54,6 +61,10 @@ class SceneConfig:
     flight_height: tuple[float, float] = (1.0, 3.0)  # start / target height range (m)
     ceiling: float = 8.0  # arena top for cluttered / forest (m); leaving the arena terminates
     side_walls: bool = False  # cluttered / forest: visible walls just inside the arena's lateral limits
+    walkers: int = 0  # moving cylinders (the last cylinders of the scene)
+    walker_speed: tuple[float, float] = (0.5, 1.5)  # m/s
+    walker_radius: tuple[float, float] = (0.25, 0.35)  # m
+    walker_height: tuple[float, float] = (3.0, 4.0)  # m (above the 1-3 m start and target heights)
 
     def __post_init__(self) -> None:
         check_choice("scene.kind", self.kind, SCENE_KINDS)
@@ -66,10 +77,44 @@ class SceneConfig:
         check_range("scene.clearance", self.clearance, 0.0, 10.0)
         check_interval("scene.flight_height", self.flight_height, 0.3, 100.0)
         check_range("scene.ceiling", self.ceiling, self.flight_height[1] + 0.5, 1000.0)
+        check_range("scene.walkers", self.walkers, 0, 256)
+        check_interval("scene.walker_speed", self.walker_speed, 0.0, 20.0)
+        check_interval("scene.walker_radius", self.walker_radius, 0.05, 2.0)
+        check_interval("scene.walker_height", self.walker_height, 0.1, 100.0)
         if self.side_walls and self.kind == "corridor":
             raise ConfigError("scene.side_walls applies to cluttered and forest scenes (the corridor has its walls)")
         if self.kind == "forest" and math.sqrt(self.sparsity) < 2 * self.tree_radius[1] + 0.2:
             raise ConfigError(f"scene.sparsity={self.sparsity} is too dense for trees of radius {self.tree_radius[1]}")
+
+
+@dataclass
+class Walkers:
+    """How the last ``count`` cylinders of a scene move in the horizontal plane: along the line through ``anchor``
+    with unit ``direction``, at path coordinate ``u = speed t + offset`` (m, t the episode time), placed at
+    ``anchor + f(u) direction`` with ``f(u) = u`` (straight, ``half_length`` 0) or the triangle wave of amplitude
+    ``half_length`` and slope +-1 (back and forth). ``velocity`` is theirs at the scene's time."""
+
+    anchor: Tensor  # [n, M, 2]
+    direction: Tensor  # [n, M, 2]
+    speed: Tensor  # [n, M]
+    offset: Tensor  # [n, M]
+    half_length: Tensor  # [n, M]
+    velocity: Tensor  # [n, M, 2]
+
+    @property
+    def count(self) -> int:
+        return self.anchor.shape[1]
+
+    def at(self, time: Tensor) -> tuple[Tensor, Tensor]:
+        """Centres [n, M, 2] and velocities [n, M, 2] at episode times ``time`` [n] (s)."""
+        u = self.speed * time[:, None] + self.offset
+        amplitude = self.half_length.clamp_min(1e-9)
+        phase = torch.remainder(u / amplitude + 1.0, 4.0)  # triangle wave: f = L (1 - |phase - 2|)
+        oscillating = self.half_length > 0
+        along = torch.where(oscillating, amplitude * (1.0 - (phase - 2.0).abs()), u)
+        sign = torch.where(oscillating & (phase >= 2.0), -1.0, 1.0)
+        centres = self.anchor + along[..., None] * self.direction
+        return centres, (sign * self.speed)[..., None] * self.direction
 
 
 @dataclass
@@ -82,6 +127,7 @@ class Scene:
     target: Tensor  # [n, 3]
     arena_low: Tensor  # [n, 3] leaving [arena_low, arena_high] terminates the episode
     arena_high: Tensor  # [n, 3]
+    walkers: Walkers | None = None  # the last cylinders move (SceneConfig.walkers)
 
     @property
     def n_envs(self) -> int:
@@ -109,6 +155,28 @@ class Scene:
         """Culling capsules of every obstacle (see ``culling_capsule``): ends [n, K_total, 3] x 2, radius."""
         parts = [family.culling_capsule(origin, reach) for family in self.families]
         return tuple(torch.cat([part[i] for part in parts], 1) for i in range(3))
+
+    def at_time(self, time: Tensor) -> Scene:
+        """The scene with its walkers placed at episode times ``time`` [n] (s): a new Scene sharing the static
+        obstacles' tensors (so a graph that saved the old positions stays valid); itself without walkers."""
+        if self.walkers is None:
+            return self
+        centres, velocity = self.walkers.at(time)
+        center = torch.cat([self.cylinders.center[:, : -self.walkers.count], centres], 1)
+        return dataclasses.replace(
+            self,
+            cylinders=dataclasses.replace(self.cylinders, center=center),
+            walkers=dataclasses.replace(self.walkers, velocity=velocity),
+        )
+
+    def obstacle_velocity(self) -> Tensor | None:
+        """Velocity of every obstacle [n, K_total, 3] (zero but the walkers'); None in a static scene."""
+        if self.walkers is None:
+            return None
+        n, total = self.obstacle_mask.shape
+        velocity = torch.zeros(n, total, 3, device=self.start.device, dtype=self.start.dtype)
+        velocity[:, total - self.walkers.count :, :2] = self.walkers.velocity
+        return velocity
 
     @property
     def obstacle_mask(self) -> Tensor:
@@ -142,7 +210,35 @@ def generate_scene(
         scene.boxes = _with_walls(scene.boxes, *_corridor_walls(n, device))
     elif cfg.side_walls:
         scene.boxes = _with_walls(scene.boxes, *_side_walls(scene))
+    if cfg.walkers:
+        scene = _with_walkers(scene, cfg, sampler)
     return scene
+
+
+def _with_walkers(scene: Scene, cfg: SceneConfig, s: _Sampler) -> Scene:
+    """``scene`` with ``cfg.walkers`` walking cylinders appended to its cylinders, placed at time 0: anchored on
+    the start-target segment (25-85 % of the way), heading anywhere; half walk straight and cross their anchor
+    1-6 s into the episode, half walk back and forth (amplitude 2-5 m, random phase)."""
+    n, m = scene.n_envs, cfg.walkers
+    fraction = s.uniform(0.25, 0.85, n, m)
+    anchor = scene.start[:, None, :2] + fraction[..., None] * (scene.target - scene.start)[:, None, :2]
+    angle = s.uniform(-math.pi, math.pi, n, m)
+    direction = torch.stack([torch.cos(angle), torch.sin(angle)], -1)
+    speed = s.uniform(*cfg.walker_speed, n, m)
+    oscillating = torch.rand(n, m, generator=s.generator, device=s.device) < 0.5
+    half_length = torch.where(oscillating, s.uniform(2.0, 5.0, n, m), 0.0)
+    offset = torch.where(oscillating, s.uniform(0.0, 4.0, n, m) * half_length, -speed * s.uniform(1.0, 6.0, n, m))
+    walkers = Walkers(anchor, direction, speed, offset, half_length, torch.zeros(n, m, 2, device=s.device))
+    z_range = torch.stack([scene.ground_height[:, None].expand(n, m), s.uniform(*cfg.walker_height, n, m)], -1)
+    c = scene.cylinders
+    cylinders = Cylinders(
+        torch.cat([c.center, anchor], 1),
+        torch.cat([c.radius, s.uniform(*cfg.walker_radius, n, m)], 1),
+        torch.cat([c.z_range, z_range], 1),
+        torch.cat([c.mask, torch.ones(n, m, dtype=torch.bool, device=s.device)], 1),
+    )
+    moving = dataclasses.replace(scene, cylinders=cylinders, walkers=walkers)
+    return moving.at_time(torch.zeros(n, device=s.device))
 
 
 WALL_THICKNESS = 0.2

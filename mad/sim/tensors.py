@@ -12,7 +12,9 @@ T = TypeVar("T")
 
 
 def take(batch: T, env_ids: Tensor) -> T:
-    """The sub-batch of rows ``env_ids`` of a (nested) dataclass of tensors."""
+    """The sub-batch of rows ``env_ids`` of a (nested) dataclass of tensors (``None`` fields stay ``None``)."""
+    if batch is None:
+        return None
     if isinstance(batch, Tensor):
         return batch[env_ids]
     return dataclasses.replace(
@@ -26,25 +28,41 @@ def put(batch: T, env_ids: Tensor, rows: T) -> None:
         value, new = getattr(batch, f.name), getattr(rows, f.name)
         if isinstance(value, Tensor):
             value[env_ids] = new
-        else:
+        elif value is not None:
             put(value, env_ids, new)
 
 
 def clone(batch: T) -> T:
     """A deep copy (new storage, autograd history kept)."""
+    if batch is None:
+        return None
     if isinstance(batch, Tensor):
         return batch.clone()
     return dataclasses.replace(batch, **{f.name: clone(getattr(batch, f.name)) for f in dataclasses.fields(batch)})
 
 
 def to(batch: T, device: torch.device | str) -> T:
+    if batch is None:
+        return None
     if isinstance(batch, Tensor):
         return batch.to(device)
     return dataclasses.replace(batch, **{f.name: to(getattr(batch, f.name), device) for f in dataclasses.fields(batch)})
 
 
+def cast(batch: T, dtype: torch.dtype) -> T:
+    """A copy with every floating-point tensor in ``dtype`` (integer and bool tensors kept)."""
+    if batch is None:
+        return None
+    if isinstance(batch, Tensor):
+        return batch.to(dtype) if batch.is_floating_point() else batch
+    fields = dataclasses.fields(batch)
+    return dataclasses.replace(batch, **{f.name: cast(getattr(batch, f.name), dtype) for f in fields})
+
+
 def cat(first: T, second: T) -> T:
     """Rows of ``first`` followed by rows of ``second``."""
+    if first is None:
+        return None
     if isinstance(first, Tensor):
         return torch.cat([first, second])
     fields = dataclasses.fields(first)

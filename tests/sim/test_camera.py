@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-import dataclasses
 import math
 
 import pytest
 import torch
 
+from mad.sim import tensors
 from mad.sim.camera import Camera, CameraConfig
 from mad.sim.frames import euler_to_matrix
 from mad.sim.geometry import Boxes, Cylinders, Spheres, ground_ray_hit
@@ -17,19 +17,12 @@ F64 = torch.float64
 CPU = torch.device("cpu")
 
 
-def _cast(obj, dtype):
-    """Copy of a Scene / primitive family with every floating tensor in ``dtype``."""
-    if isinstance(obj, torch.Tensor):
-        return obj.to(dtype) if obj.is_floating_point() else obj
-    return dataclasses.replace(obj, **{f.name: _cast(getattr(obj, f.name), dtype) for f in dataclasses.fields(obj)})
-
-
 def sphere_trace(scene: Scene, origin, directions, max_range, iters=300, eps=1e-7):
     """Z-depth by sphere tracing the exact scene SDF (float64) along rays with unit forward component.
 
     Returns (depth [n, R], converged [n, R]); depth is max_range for rays that leave the range.
     """
-    scene = _cast(scene, F64)
+    scene = tensors.cast(scene, F64)
     origin, directions = origin.double(), directions.double()
     length = directions.norm(dim=-1)
     t = torch.zeros(directions.shape[:2], dtype=F64)

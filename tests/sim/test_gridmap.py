@@ -17,6 +17,7 @@ import torch
 from grid_oracles import segment_box, voxel_centres  # tests/sim is on sys.path
 
 from mad.config import ConfigError
+from mad.sim import tensors
 from mad.sim.camera import Camera, CameraConfig
 from mad.sim.frames import DEG, body_rotation, euler_to_matrix, yaw_rotation
 from mad.sim.geometry import Boxes, Cylinders, Spheres
@@ -40,12 +41,6 @@ F64 = torch.float64
 CPU = torch.device("cpu")
 TIE = 1e-5  # metres: voxels whose boundary lies this close to a segment are ties
 BACKENDS = pytest.mark.parametrize("backend", ["torch", "numba"])  # the visibility kernels
-
-
-def _cast(obj, dtype):
-    if isinstance(obj, torch.Tensor):
-        return obj.to(dtype) if obj.is_floating_point() else obj
-    return dataclasses.replace(obj, **{f.name: _cast(getattr(obj, f.name), dtype) for f in dataclasses.fields(obj)})
 
 
 def _heading(yaw: torch.Tensor) -> torch.Tensor:
@@ -113,7 +108,7 @@ def test_occupancy_marks_the_documented_index():
 def _inside_margin(scene: Scene, points: torch.Tensor) -> torch.Tensor:
     """min over solids of a signed inside measure [n, P] (float64): <= 0 inside; |value| bounds the distance to
     the boundary from above inside and from below outside, so |value| > TIE means no tie."""
-    scene = _cast(scene, F64)
+    scene = tensors.cast(scene, F64)
     p = points[:, :, None, :]  # [n, P, 1, 3]
     margins = [p[..., 0, 2] - scene.ground_height[:, None]]
     s = scene.spheres
