@@ -49,7 +49,7 @@ class PlannerConfig:
     horizon: float = 2.0  # s: duration of each primitive
     sample_dt: float = 0.1  # s: spacing of the predicted samples checked for collision
     yaw_span_deg: float = 75.0  # primitives' headings within +- this of the goal direction
-    yaw_step_deg: float = 15.0
+    yaw_step_deg: float = 10.0
     pitch_deg: tuple[float, ...] = (-15.0, 0.0, 15.0)  # climb angles around the goal's elevation
     speed_fractions: tuple[float, ...] = (1.0, 0.6, 0.3)  # of the episode's desired max speed (plus a stop)
     safety_margin: float = 0.15  # m of clearance beyond the drone radius that a primitive must keep
@@ -62,7 +62,7 @@ class PlannerConfig:
     min_height: float = 0.4  # m above the ground
     ceiling_margin: float = 0.4  # m below the arena top
     voxel: float = 0.2  # m: the depth planner's map resolution
-    sensing_speed_limit: bool = False  # depth planner: no faster than it can stop within the camera's range
+    sensing_speed_limit: bool = True  # depth planner: no faster than it can stop within the camera's range
 
     def __post_init__(self) -> None:
         check_range("planner.horizon", self.horizon, 0.1, 20.0)
