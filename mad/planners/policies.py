@@ -18,7 +18,7 @@ from mad.envs.navigation import NavigationEnv
 from mad.envs.policies import Policy
 from mad.planners.depth_map import DepthClearanceMap
 from mad.planners.primitives import PlannerConfig, PrimitivePlanner
-from mad.sim.frames import DEG, body_rotation
+from mad.sim.frames import body_rotation
 
 PLANNERS = ("privileged", "depth")
 
@@ -70,7 +70,7 @@ class _PlannerPolicy:
         self._sense(obs)
         return self.planner.act(
             env.state, env.params, env.scene.target, self._max_speed(), self._clearance, self._geofence(),
-            self.unreachable, self._view(),
+            self.unreachable,
         )  # fmt: skip
 
     def _max_speed(self) -> Tensor:
@@ -82,9 +82,6 @@ class _PlannerPolicy:
 
     def _clearance(self, points: Tensor) -> Tensor:
         raise NotImplementedError
-
-    def _view(self) -> tuple[Tensor, float] | None:
-        return None
 
 
 class PrivilegedPolicy(_PlannerPolicy):
@@ -110,7 +107,6 @@ class DepthPolicy(_PlannerPolicy):
             raise ValueError("the depth planner needs the camera: env.render_depth must be true")
         reach = self.planner.hard + cfg.comfort_margin
         self.map = DepthClearanceMap(env.scene.arena_low, env.scene.arena_high, cfg.voxel, reach)
-        self.half_fov = 0.5 * env.cfg.camera.hfov_deg * DEG
         # Stopping from v under the tracking controller takes about v (1 / gain + 1 / lag) metres (the velocity
         # error decays with the gain's time constant behind the actuation lag): the speed whose stop fits in range.
         settle = 1.0 / cfg.tracking_gain + 1.0 / self.planner.lag
@@ -135,6 +131,3 @@ class DepthPolicy(_PlannerPolicy):
     def _max_speed(self) -> Tensor:
         speed = self.env.max_speed
         return speed.clamp_max(self.range_speed) if self.cfg.sensing_speed_limit else speed
-
-    def _view(self) -> tuple[Tensor, float]:
-        return self.env.state.heading, self.half_fov

@@ -13,9 +13,8 @@ Every control step (30 Hz) and for every env:
    between samples keep it too), is below ``drone_radius + safety_margin``, or that leaves the geofence (the
    arena box, ``min_height`` above the ground and ``ceiling_margin`` below its top). Feasible ones cost
    ``goal_weight`` x the closest approach to the goal (m) + ``clearance_weight`` x the time spent within
-   ``comfort_margin`` of the hard limit, weighted by depth (s) + ``smooth_weight`` x the change of command (m/s)
-   + ``unknown_weight`` x the time spent outside the camera's horizontal field of view (s; what the depth planner
-   has not looked at).
+   ``comfort_margin`` of the hard limit, nearer samples weighing more (s) + ``smooth_weight`` x the change of
+   command (m/s).
 4. **Choice.** The cheapest feasible primitive; with none, the one whose first infeasible sample comes latest
    (status ``BLOCKED``). A goal inside an obstacle or outside the geofence is refused (status ``UNREACHABLE``):
    the vehicle stops and holds.
@@ -57,7 +56,6 @@ class PlannerConfig:
     goal_weight: float = 1.0
     clearance_weight: float = 2.0
     smooth_weight: float = 0.2
-    unknown_weight: float = 0.0
     tracking_gain: float = 2.0  # 1/s
     min_height: float = 0.4  # m above the ground
     ceiling_margin: float = 0.4  # m below the arena top
@@ -74,7 +72,7 @@ class PlannerConfig:
         for i, fraction in enumerate(self.speed_fractions):
             check_range(f"planner.speed_fractions[{i}]", fraction, 0.01, 2.0)
         for name in ("safety_margin", "comfort_margin", "goal_weight", "clearance_weight", "smooth_weight",
-                     "unknown_weight", "min_height", "ceiling_margin"):  # fmt: skip
+                     "min_height", "ceiling_margin"):  # fmt: skip
             check_range(f"planner.{name}", getattr(self, name), 0.0, 100.0)
         check_range("planner.tracking_gain", self.tracking_gain, 0.1, 20.0)
         check_range("planner.voxel", self.voxel, 0.02, 2.0)
@@ -169,11 +167,9 @@ class PrimitivePlanner:
         clearance: ClearanceFn,
         geofence: tuple[Tensor, Tensor, Tensor],
         unreachable: Tensor,
-        view: tuple[Tensor, float] | None = None,
     ) -> Tensor:
         """The local-frame action [n, 3] of the chosen primitive. ``geofence``: (arena low [n, 3], high [n, 3],
-        ground height [n]); ``unreachable`` [n]: goals to refuse; ``view``: (camera heading [n, 2], half
-        horizontal field of view in rad) for the unknown-space cost."""
+        ground height [n]); ``unreachable`` [n]: goals to refuse (the vehicle stops)."""
         cfg, n = self.cfg, state.position.shape[0]
         commands = self.commands(state.position, target, max_speed)  # [n, C, 3]
         samples = self.predict(state, commands, params)  # [n, C, S, 3]
@@ -195,13 +191,6 @@ class PrimitivePlanner:
         cost = cfg.goal_weight * (samples - target[:, None, None]).norm(dim=-1).amin(-1)
         cost += cfg.clearance_weight * cfg.sample_dt * (closeness * depth).sum(-1)
         cost += cfg.smooth_weight * (commands - self.previous[:, None]).norm(dim=-1)
-        if view is not None and cfg.unknown_weight > 0:
-            heading, half_fov = view
-            offset = samples[..., :2] - state.position[:, None, None, :2]
-            along = (offset * heading[:, None, None]).sum(-1)
-            across = offset[..., 0] * heading[:, None, None, 1] - offset[..., 1] * heading[:, None, None, 0]
-            outside = (torch.atan2(across.abs(), along) > half_fov) & (offset.norm(dim=-1) > 1.0)
-            cost += cfg.unknown_weight * cfg.sample_dt * outside.sum(-1)
         ranked = torch.where(feasible, cost, math.inf)
         best = ranked.argmin(-1)
         fallback = (first_bad.float() - 1e-3 * cost).argmax(-1)  # latest violation, then cheapest
