@@ -6,7 +6,7 @@
     mad viz grid grids.npz --env 0 --step 40 --out grid.png --gif grid.gif
 
 Each subcommand is a pair of small functions: ``_add_<name>(subparsers)`` declares its arguments and sets
-``func`` to ``_cmd_<name>(args) -> int``; register new ones (train, eval, bench, report, viz, export, fly) in
+``func`` to ``_cmd_<name>(args) -> int``; register new ones (train, sweep, eval, bench, report, viz, export, fly) in
 :func:`build_parser`. Heavy imports (torch, matplotlib) happen inside the command functions so that ``mad --help``
 stays fast. Expected failures (:class:`~mad.config.ConfigError`, ``ValueError``, ``FileNotFoundError``) print
 ``error: <message>`` to stderr and exit with code 2, like argparse's own usage errors.
@@ -40,6 +40,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_train_wm(commands)
     _add_eval_wm(commands)
     _add_train(commands)
+    _add_sweep(commands)
     _add_eval(commands)
     _add_plot(commands)
     _add_slim(commands)
@@ -173,8 +174,11 @@ def _cmd_train_wm(args: argparse.Namespace) -> int:
     return _run_trainer(WorldModelTrainConfig, WorldModelTrainer, "wm", args)
 
 
-def _run_trainer(config_class, trainer_class, presets: str, args: argparse.Namespace) -> int:
-    """Build the run config (preset + overrides, or the saved config on --resume), train, print JSON lines."""
+def _run_trainer(
+    config_class, trainer_class, presets: str, args: argparse.Namespace, algorithm: str | None = None
+) -> int:
+    """Build the run config (preset + overrides, or the saved config on --resume), train, print JSON lines; a
+    named ``algorithm`` is recorded in the run folder (``algorithm.txt``) for later resumes."""
     from pathlib import Path
 
     from mad.algos.run import CONFIG
@@ -186,6 +190,8 @@ def _run_trainer(config_class, trainer_class, presets: str, args: argparse.Names
     else:
         cfg = load_config(config_class, f"{presets}/{args.preset}", overrides)
     trainer = trainer_class(cfg, args.run_dir, resume=args.resume)
+    if algorithm is not None:
+        (Path(args.run_dir) / ALGORITHM_FILE).write_text(algorithm + "\n")
     print(_json({"run_dir": args.run_dir, "parameters": trainer.parameter_counts()}))
     evaluation = trainer.train()
     print(_json({"env_steps": trainer.env_steps, "updates": trainer.updates, **evaluation}))
@@ -216,16 +222,64 @@ def _add_train(commands) -> None:
         "to --run-dir. Trailing key=value pairs override the config, e.g. env.scene.kind=forest "
         "time_limit_minutes=30 agent.actor_lr=1e-4.",
     )
-    p.add_argument("--algo", choices=ALGORITHMS, default="mad-dreamer", help="learner (default: %(default)s)")
+    p.add_argument("--algo", choices=ALGORITHMS, help="learner (default: mad-dreamer; on --resume: the run's own)")
     _add_run_arguments(p)
     p.set_defaults(func=_cmd_train)
 
 
+def _add_sweep(commands) -> None:
+    p = commands.add_parser(
+        "sweep",
+        help="train several seeds as separate processes",
+        description="Train one run per seed, --parallel at a time, each a 'mad train' process with --threads intra-op "
+        "threads, in ROOT/NAME-seedN (logs in ROOT/NAME-seedN.log), the folders 'mad plot' groups. A seed whose "
+        "folder holds a checkpoint is resumed, so rerunning a sweep finishes its unfinished seeds. Trailing "
+        "key=value pairs override every seed's config.",
+    )
+    p.add_argument("--algo", choices=ALGORITHMS, default="mad-dreamer", help="learner (default: %(default)s)")
+    p.add_argument("--preset", choices=WM_PRESETS, default="cpu", help="size preset (default: %(default)s)")
+    p.add_argument("--seeds", required=True, help="seeds: N, N-M or a comma list (e.g. 0-7)")
+    p.add_argument("--parallel", type=int, default=2, help="seeds trained at once (default: %(default)s)")
+    p.add_argument("--threads", type=int, default=1, help="intra-op threads per seed (default: %(default)s)")
+    p.add_argument("--root", default="runs", metavar="DIR", help="where the seed folders go (default: %(default)s)")
+    p.add_argument("--name", help="sweep name (default: ALGO-PRESET)")
+    p.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides")
+    p.set_defaults(func=_cmd_sweep)
+
+
+def _cmd_sweep(args: argparse.Namespace) -> int:
+    from mad.algos.sweep import parse_seeds, run_sweep, seed_runs
+
+    if args.threads < 1:
+        raise ValueError(f"--threads must be >= 1, got {args.threads}")
+    runs = seed_runs(args.algo, args.preset, parse_seeds(args.seeds), args.root, args.name or f"{args.algo}-"
+                     f"{args.preset}", list(args.overrides))  # fmt: skip
+    codes = run_sweep(runs, args.parallel, args.threads)
+    summary = [{"seed": run.seed, "run_dir": str(run.run_dir), "resumed": "--resume" in run.argv,
+                "exit_code": codes[run.seed], "log": str(run.log)} for run in runs]  # fmt: skip
+    print(_json({"sweep": summary}))
+    return 0 if all(code == 0 for code in codes.values()) else 1
+
+
+ALGORITHM_FILE = "algorithm.txt"  # beside a run's config: the learner that trains it, for --resume
+
+
 def _cmd_train(args: argparse.Namespace) -> int:
+    """Train ``--algo`` (on --resume: the run's own learner, from its ``algorithm.txt``; an --algo that names
+    another is an error)."""
+    from pathlib import Path
+
     from mad.algos.registry import ALGORITHMS as REGISTRY
 
-    algorithm = REGISTRY[args.algo]
-    return _run_trainer(algorithm.config, algorithm.trainer, algorithm.presets, args)
+    recorded = Path(args.run_dir) / ALGORITHM_FILE
+    name = args.algo or "mad-dreamer"
+    if args.resume and recorded.is_file():
+        saved = recorded.read_text().strip()
+        if args.algo is not None and args.algo != saved:
+            raise ValueError(f"--algo {args.algo}: the run in {args.run_dir} trains {saved}; drop --algo to resume it")
+        name = saved
+    algorithm = REGISTRY[name]
+    return _run_trainer(algorithm.config, algorithm.trainer, algorithm.presets, args, name)
 
 
 def _add_eval(commands) -> None:
