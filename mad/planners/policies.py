@@ -90,7 +90,7 @@ class PrivilegedPolicy(_PlannerPolicy):
     def _start(self, ids: Tensor) -> None:
         super()._start(ids)
         target = self.env.scene.target
-        blocked = self.env.scene.sdf(target[:, None])[:, 0] <= self.planner.hard
+        blocked = self.env.scene.sdf(target[:, None])[:, 0] <= 0.0  # inside an obstacle or below the ground
         self.unreachable[ids] = (blocked | self._outside_geofence(target))[ids]
 
     def _clearance(self, points: Tensor) -> Tensor:
@@ -99,7 +99,7 @@ class PrivilegedPolicy(_PlannerPolicy):
 
 class DepthPolicy(_PlannerPolicy):
     """Plans on the depth frames fused with the odometry (:class:`DepthClearanceMap`); a goal is refused once the
-    map shows it inside an obstacle (or it lies outside the geofence)."""
+    map puts it within the drone radius of a seen surface (or it lies outside the geofence)."""
 
     def __init__(self, env: NavigationEnv, cfg: PlannerConfig) -> None:
         super().__init__(env, cfg)
