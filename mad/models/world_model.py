@@ -92,6 +92,7 @@ class WorldModelConfig:
     grid_scale: float = 1.0  # weight of the occupancy and visibility terms (4,000 voxels each) in the reconstruction
     sensory_scale: float = 1.0  # weight of the sensory term inside the reconstruction (grid terms sum 8,000 voxels)
     occupancy_positive_weight: float = 1.0  # BCE weight of occupied (visible) voxels; 1 = paper eq. (10)
+    occupancy_level_weights: tuple[float, ...] = ()  # per grid level (ground up), times the positive weight; (): 1
     open_loop_weight: float = 0.0  # weight of the open-loop prior's sensory / reward / continuation loss; 0: off
     open_loop_horizon: int = 16  # prior steps rolled from each start
     open_loop_stride: int = 4  # steps between the posterior states the open-loop rollouts start from
@@ -121,6 +122,8 @@ class WorldModelConfig:
             "occupancy_positive_weight", "open_loop_weight",
         ):  # fmt: skip
             check_range(f"model.{name}", getattr(self, name), 0.0, 1e4)
+        for i, level_weight in enumerate(self.occupancy_level_weights):
+            check_range(f"model.occupancy_level_weights[{i}]", level_weight, 0.0, 1e4)
         check_range("model.open_loop_horizon", self.open_loop_horizon, 1, 1024)
         check_range("model.open_loop_stride", self.open_loop_stride, 1, 1024)
         check_range("model.lr", self.lr, 1e-8, 1.0)
@@ -166,6 +169,12 @@ class WorldModel(nn.Module):
     def __init__(self, cfg: WorldModelConfig, spaces: Spaces = Spaces()):
         super().__init__()
         self.cfg, self.spaces = cfg, spaces
+        levels = spaces.grid_shape[2]
+        if cfg.occupancy_level_weights and len(cfg.occupancy_level_weights) != levels:
+            raise ConfigError(
+                f"model.occupancy_level_weights has {len(cfg.occupancy_level_weights)} entries; the grid has "
+                f"{levels} levels (give one weight per level, ground up, or none)"
+            )
         self.sensory_dims = cfg.sensory_dims
         n_sensory = len(self.sensory_dims)
         self.image_encoder = (
@@ -249,6 +258,15 @@ class WorldModel(nn.Module):
         return out
 
     # ------------------------------------------------------------------------------------------------ loss
+    def _occupancy_positive_weight(self, device: torch.device, dtype: torch.dtype) -> Tensor:
+        """BCE weight of an occupied voxel: ``occupancy_positive_weight``, times its level's entry of
+        ``occupancy_level_weights`` where given ([V] then, in the grid's C order: the level is the fastest index)."""
+        weight = torch.tensor(self.cfg.occupancy_positive_weight, device=device, dtype=dtype)
+        if not self.cfg.occupancy_level_weights:
+            return weight
+        levels = torch.tensor(self.cfg.occupancy_level_weights, device=device, dtype=dtype)
+        return weight * levels.repeat(self.spaces.n_voxels // levels.numel())
+
     def loss(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, Tensor], State]:
         """Paper eq. (8)-(11) on a batch of sequences [B, T, ...]: ``depth`` (m), ``proprioception`` [.., 9],
         ``action`` (previous action, normalised), ``reward``, ``continuation`` (0 after a termination),
@@ -265,7 +283,7 @@ class WorldModel(nn.Module):
         terms: dict[str, Tensor] = {}
         if "occupancy" in out:
             visible = batch["visibility"].to(dtype)
-            weight = torch.tensor(cfg.occupancy_positive_weight, device=visible.device, dtype=dtype)
+            weight = self._occupancy_positive_weight(visible.device, dtype)
             occupancy_bce = F.binary_cross_entropy_with_logits(
                 out["occupancy"], batch["occupancy"].to(dtype), reduction="none", pos_weight=weight
             )

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import pytest
 import torch
@@ -207,6 +208,27 @@ def test_occupancy_positive_weight_scales_only_occupied_voxels():
             terms[weight, occupied] = model.loss(filled)[1]["loss/occupancy"]
     assert torch.allclose(terms[3.0, True], 3 * terms[1.0, True])
     assert torch.allclose(terms[3.0, False], terms[1.0, False])
+
+
+def test_occupancy_level_weights_scale_each_level_of_occupied_voxels():
+    """With one level occupied at a time (all voxels visible), the occupancy term scales by that level's weight;
+    free voxels are untouched; a weight list of the wrong length is refused naming the field."""
+    batch = _batch()
+    level = torch.arange(120) % 5  # the grid's C order over (4, 6, 5): the level is the fastest index
+    weights = (1.0, 2.0, 0.5, 4.0, 3.0)
+    for z, w in enumerate(weights):
+        terms = []
+        for level_weights in ((), weights):
+            model = WorldModel(dataclasses.replace(TINY, occupancy_level_weights=level_weights), SPACES)
+            model.grid_head = _FixedLogits(torch.zeros(2, 5, 120))
+            occupied = (level == z).expand_as(batch["occupancy"])
+            filled = {**batch, "occupancy": occupied, "visibility": torch.ones_like(batch["visibility"])}
+            torch.manual_seed(0)
+            terms.append(model.loss(filled)[1]["loss/occupancy"])
+        free_part = math.log(2.0) * (120 - 24)  # logits 0: every voxel costs log 2, times its weight if occupied
+        assert torch.allclose(terms[1] - free_part, w * (terms[0] - free_part), rtol=1e-5)
+    with pytest.raises(ConfigError, match=r"model\.occupancy_level_weights"):
+        WorldModel(dataclasses.replace(TINY, occupancy_level_weights=(1.0, 2.0)), SPACES)
 
 
 def test_grid_scale_weights_only_the_map_terms():
