@@ -6,7 +6,8 @@
 - **corridor** (paper Fig. 12): the 5 m x 40 m corridor with irregularly spaced obstacles (``scene.kind=corridor``)
   at desired max speeds {5, 7, 10} m/s, seed ``CORRIDOR_SEED``, a 30 s limit (the corridor is 40 m long).
 - **dynamic** (paper Fig. 13): an open arena (no static obstacle, no side margin) crossed by {4, 8, 16} walkers
-  (:class:`mad.sim.scene.Walkers`: 0.5-1.5 m/s, straight or back and forth) at 5 m/s desired, seed
+  (:class:`mad.sim.scene.Walkers`: 0.5-1.5 m/s, straight or back and forth; columns from the ground to the arena
+  top, so that flying over them is no way out) at 5 m/s desired, seed
   ``DYNAMIC_SEED + walkers``; what counts beside success is the smallest clearance kept (``min_clearance``).
 
 Every cell flies ``scenes`` (20) episodes, one env per episode, with the method's own camera (5 m range in every
@@ -68,7 +69,8 @@ class Method:
 
 
 def _cell_env(base: NavigationConfig, scene: SceneConfig, speed: float, seed: int, scenes: int, **changes):
-    """``base``'s camera and dynamics with a benchmark's scene, speed, seed and rules."""
+    """``base``'s camera and dynamics with a benchmark's scene (built from the defaults, never from the method's
+    training scene, so that every method flies the same scenes), speed, seed and rules."""
     check_range("speed", speed, 0.1, 50.0)
     check_range("scenes", scenes, 1, 4096)
     return dataclasses.replace(
@@ -84,22 +86,22 @@ def forest_seed(sparsity: float) -> int:
 def forest_cell_config(base: NavigationConfig, sparsity: float, speed: float, scenes: int) -> NavigationConfig:
     """The env of one forest cell."""
     check_range("sparsity", sparsity, 2.0, 1000.0)
-    scene = dataclasses.replace(base.scene, kind="forest", sparsity=sparsity, side_margin=0.0, side_walls=False,
-                                walkers=0)  # fmt: skip
+    scene = SceneConfig(kind="forest", sparsity=sparsity, side_margin=0.0)
     return _cell_env(base, scene, speed, forest_seed(sparsity), scenes)
 
 
 def corridor_cell_config(base: NavigationConfig, speed: float, scenes: int) -> NavigationConfig:
     """The env of one corridor cell."""
-    scene = dataclasses.replace(base.scene, kind="corridor", side_walls=False, walkers=0)
+    scene = SceneConfig(kind="corridor")
     return _cell_env(base, scene, speed, CORRIDOR_SEED, scenes, episode_time=CORRIDOR_TIME)
 
 
 def dynamic_cell_config(base: NavigationConfig, walkers: float, scenes: int) -> NavigationConfig:
     """The env of one dynamic-obstacle cell."""
     check_range("walkers", walkers, 1, 256)
-    scene = dataclasses.replace(base.scene, kind="cluttered", n_obstacles=0, side_margin=0.0, side_walls=False,
-                                walkers=round(walkers))  # fmt: skip
+    top = SceneConfig().ceiling  # walkers from the ground to the arena top: they cannot be overflown
+    scene = SceneConfig(kind="cluttered", n_obstacles=0, side_margin=0.0, walkers=round(walkers),
+                        walker_height=(top, top))  # fmt: skip
     return _cell_env(base, scene, DYNAMIC_SPEED, DYNAMIC_SEED + round(walkers), scenes)
 
 

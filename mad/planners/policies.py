@@ -80,12 +80,14 @@ class _PlannerPolicy:
     def _sense(self, obs: dict[str, Tensor]) -> None:
         """Take in the step's sensing (and update :attr:`unreachable`)."""
 
-    def _clearance(self, points: Tensor) -> Tensor:
+    def _clearance(self, samples: Tensor, lookahead: Tensor) -> Tensor:
+        """Clearance (m) at primitive samples [n, C, S, 3], ``lookahead`` [S] s ahead: [n, C, S]."""
         raise NotImplementedError
 
 
 class PrivilegedPolicy(_PlannerPolicy):
-    """Plans on the true signed distance to the obstacles and the ground (``env.scene``)."""
+    """Plans on the true signed distance to the obstacles and the ground (``env.scene``), moving obstacles
+    (walkers) placed where they will be at each sample's time."""
 
     def _start(self, ids: Tensor) -> None:
         super()._start(ids)
@@ -93,8 +95,14 @@ class PrivilegedPolicy(_PlannerPolicy):
         blocked = self.env.scene.sdf(target[:, None])[:, 0] <= 0.0  # inside an obstacle or below the ground
         self.unreachable[ids] = (blocked | self._outside_geofence(target))[ids]
 
-    def _clearance(self, points: Tensor) -> Tensor:
-        return self.env.scene.sdf(points)
+    def _clearance(self, samples: Tensor, lookahead: Tensor) -> Tensor:
+        n, c, s, _ = samples.shape
+        scene = self.env.scene
+        if scene.walkers is None:
+            return scene.sdf(samples.reshape(n, c * s, 3)).reshape(n, c, s)
+        now = self.env.episode_step.to(samples.dtype) * self.env.dt  # [n] the episodes' times
+        later = [scene.at_time(now + ahead).sdf(samples[:, :, k]) for k, ahead in enumerate(lookahead)]
+        return torch.stack(later, -1)
 
 
 class DepthPolicy(_PlannerPolicy):
@@ -125,8 +133,9 @@ class DepthPolicy(_PlannerPolicy):
         inside = self.map.query(env.scene.target[:, None])[:, 0] <= env.cfg.drone_radius
         self.unreachable |= inside
 
-    def _clearance(self, points: Tensor) -> Tensor:
-        return self.map.query(points)
+    def _clearance(self, samples: Tensor, lookahead: Tensor) -> Tensor:
+        n, c, s, _ = samples.shape  # the map is of a static world: the lookahead does not matter
+        return self.map.query(samples.reshape(n, c * s, 3)).reshape(n, c, s)
 
     def _max_speed(self) -> Tensor:
         speed = self.env.max_speed

@@ -9,9 +9,10 @@ Every control step (30 Hz) and for every env:
    with the mid-range drag and lag, RK4 at ``sample_dt``) for ``horizon`` seconds from the current state: the
    primitive is the trajectory the vehicle would fly, momentum and actuation lag included.
 3. **Cost.** A primitive is infeasible from the first sample whose clearance (a :class:`ClearanceFn`: the true
-   signed distance or a depth map), less half the spacing to its neighbouring samples (so that the segments
-   between samples keep it too), is below ``drone_radius + safety_margin``, or that leaves the geofence (the
-   arena box, ``min_height`` above the ground and ``ceiling_margin`` below its top). Feasible ones cost
+   signed distance, moving obstacles placed where they will be at the sample's time, or a depth map), less half
+   the spacing to its neighbouring samples (so that the segments between samples keep it too), is below
+   ``drone_radius + safety_margin``, or that leaves the geofence (the arena box, ``min_height`` above the ground
+   and ``ceiling_margin`` below its top). Feasible ones cost
    ``goal_weight`` x the closest approach to the goal (m) + ``clearance_weight`` x the time spent within
    ``comfort_margin`` of the hard limit, nearer samples weighing more (s) + ``smooth_weight`` x the change of
    command (m/s).
@@ -37,7 +38,8 @@ from mad.sim import dynamics
 from mad.sim.dynamics import DynamicsConfig, DynamicsParams, QuadState
 from mad.sim.frames import DEG, world_to_local, yaw_rotation
 
-ClearanceFn = Callable[[Tensor], Tensor]  # world points [n, P, 3] -> clearance (m) [n, P]
+# (primitive samples [n, C, S, 3] world frame, their lookahead times [S] in s) -> clearance (m) [n, C, S]
+ClearanceFn = Callable[[Tensor, Tensor], Tensor]
 
 PLANNING, BLOCKED, UNREACHABLE = 0, 1, 2  # planner status per env
 STATUS_NAMES = ("planning", "blocked", "unreachable")
@@ -173,12 +175,13 @@ class PrimitivePlanner:
         cfg, n = self.cfg, state.position.shape[0]
         commands = self.commands(state.position, target, max_speed)  # [n, C, 3]
         samples = self.predict(state, commands, params)  # [n, C, S, 3]
-        c, s = samples.shape[1:3]
+        s = samples.shape[2]
         # Clearance beyond the hard limit, less half the distance to the next sample: the clearance is 1-Lipschitz,
         # so a sample with room >= 0 keeps the hard limit over its half of the segments on either side.
         gap = (samples[:, :, 1:] - samples[:, :, :-1]).norm(dim=-1)
         half_gap = 0.5 * torch.maximum(F.pad(gap, (1, 0)), F.pad(gap, (0, 1)))  # [n, C, S]
-        room = clearance(samples.reshape(n, c * s, 3)).reshape(n, c, s) - self.hard - half_gap
+        lookahead = cfg.sample_dt * torch.arange(1, s + 1, device=self.device)
+        room = clearance(samples, lookahead) - self.hard - half_gap
         low, high, ground = geofence
         inside = ((samples[..., :2] >= low[:, None, None, :2]) & (samples[..., :2] <= high[:, None, None, :2])).all(-1)
         inside &= samples[..., 2] >= (ground + cfg.min_height)[:, None, None]

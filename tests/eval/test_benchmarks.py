@@ -43,6 +43,7 @@ def test_every_speed_and_every_method_flies_the_same_forests():
     other_speed = forest_cell_config(BASE, 20.0, 10.0, 6)
     trained_elsewhere = NavigationConfig(render_depth=False, seed=3)
     trained_elsewhere.scene.kind, trained_elsewhere.scene.side_margin = "cluttered", 3.0
+    trained_elsewhere.scene.width, trained_elsewhere.scene.tree_radius = 20.0, (0.2, 0.3)
     other_method = forest_cell_config(trained_elsewhere, 20.0, 7.0, 6)
     reference = _scene_tensors(first)
     for cfg in (other_speed, other_method):
@@ -120,6 +121,9 @@ def test_corridor_and_dynamic_cells_share_their_scenes_across_methods_and_speeds
     env = NavigationEnv(dynamic)
     env.reset()
     assert env.scene.cylinders.count == 8 and env.scene.walkers.count == 8
+    tops = env.scene.cylinders.z_range[..., 1]
+    assert torch.equal(tops, env.scene.arena_high[:, 2:3].expand_as(tops))  # no flying over a walker
+    assert dynamic_cell_config(BASE, 8.0, 4).scene == dynamic.scene
 
 
 def test_a_dynamic_cell_records_clearance_and_a_showcase_that_redraws(tmp_path):

@@ -12,6 +12,7 @@ import torch
 from mad.config import ConfigError
 from mad.envs.evaluation import evaluate_policy
 from mad.envs.navigation import NavigationConfig, NavigationEnv
+from mad.eval.benchmarks import dynamic_cell_config
 from mad.planners.depth_map import DepthClearanceMap
 from mad.planners.policies import make_planner
 from mad.planners.primitives import UNREACHABLE, PlannerConfig
@@ -149,3 +150,11 @@ def test_depth_planner_needs_the_camera():
     env = NavigationEnv(dataclasses.replace(_env_cfg(SceneConfig(), 1, 0), render_depth=False))
     with pytest.raises(ValueError, match="render_depth"):
         make_planner("depth")(env)
+
+
+def test_privileged_planner_foresees_walkers():
+    """Among walkers the privileged planner checks each primitive sample against where the walkers will be then:
+    every episode arrives, and none comes within the drone radius of a walker."""
+    cfg = dynamic_cell_config(NavigationConfig(), 8.0, 4)
+    scores = evaluate_policy(cfg, make_planner("privileged"), 4, progress=False)
+    assert scores["success_rate"] == 1.0 and scores["min_clearance"] > 0.0
