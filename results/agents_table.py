@@ -49,6 +49,13 @@ ROWS = [  # folder, note shown beside it (the README's order)
         "the same with visible side walls in training (evaluated without them); its 60-minute checkpoint, "
         "`pretrained/mad-dreamer-cpu.pt`; latent mode; sampled",
     ),
+    (
+        "dreamer-cpu-walls-curriculum-s0",
+        "that recipe from scratch (no `init_from`) on depth, DreamerV3; latent mode; sampled",
+    ),
+    ("dreamer-cpu-walls-curriculum-s1", "the same, seed 1; latent mode; sampled"),
+    ("mad-dreamer-cpu-walls-scratch-s0", "that recipe from scratch, MAD-Dreamer; latent mode; sampled"),
+    ("mad-dreamer-cpu-walls-scratch-s1", "the same, seed 1; latent mode; sampled"),
 ]
 OUTCOMES = ("success_rate", "collision_rate", "out_of_arena_rate", "time_out_rate")
 
