@@ -3,10 +3,10 @@
 Per env, a voxel grid of side ``voxel`` covers the arena box (the geofence a real planner is given) plus a margin.
 Every depth pixel with a return within the camera's range gives a hit point in the world frame (the camera pose
 from the true odometry); the first hit that falls in a voxel marks it occupied and lowers the clearance of every
-voxel within ``reach`` to the distance between the two voxel centres, less half a voxel diagonal (the hit and the
-query point may each lie anywhere in their voxels: the value is the distance to the nearest hit to within one
-voxel diagonal). Voxels no hit came within ``reach`` of read ``reach``: unseen space counts as free, as in
-EGO-Planner's optimistic local map.
+voxel within ``reach`` to the distance between the two voxel centres, less half a voxel diagonal ``h`` (the hit
+and the query point may each lie anywhere in their voxels, and only a voxel's first hit counts: the value lies
+between the distance to the nearest hit less ``3 h`` and that distance plus ``h``). Voxels no hit came within
+``reach`` of read ``reach``: unseen space counts as free, as in EGO-Planner's optimistic local map.
 """
 
 from __future__ import annotations
