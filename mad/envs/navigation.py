@@ -219,17 +219,19 @@ def transition(
 ):
     """One control period: clip and rotate the local command, integrate eq. (1), score eq. (3)-(6).
 
-    Returns (state, reward, reward terms, collided, outside the arena, reached the target).
+    Returns (state, reward, reward terms, collided, outside the arena, reached the target, distance to the nearest
+    obstacle surface [n]).
     """
     command_local = dynamics.clip_command(action, params)
     command = local_to_world(command_local, yaw_rotation(previous.heading))
     state = dynamics.step(previous, command, params, dynamics_cfg)
-    collided = scene.sdf(state.position[:, None])[:, 0] <= drone_radius
+    clearance = obstacle_clearance(state.position, scene)  # [n] to the nearest obstacle surface
+    collided = torch.minimum(state.position[:, 2] - scene.ground_height, clearance) <= drone_radius
     outside = outside_arena(state.position, scene)
     reward, terms = navigation_reward(state, previous.thrust, command, collided, outside, scene, max_speed, weights)
     distance = (state.position - scene.target).detach().norm(dim=-1)
     success = (distance <= success_radius) & ~collided
-    return state, reward, terms, collided, outside, success
+    return state, reward, terms, collided, outside, success, clearance.detach()
 
 
 def state_observation(state: QuadState, scene: Scene, max_speed: Tensor, n_obstacles: int) -> tuple[Tensor, Tensor]:
@@ -393,7 +395,7 @@ class NavigationEnv:
         if self.scene.walkers is not None:  # the walkers move on: the step ends among them at their new places
             self.scene = self.scene.at_time((self.episode_step + 1).to(self.state.position.dtype) * self.dt)
         with self._phase("physics"):
-            state, reward, terms, collided, outside, arrived = self._transition(
+            state, reward, terms, collided, outside, arrived, clearance = self._transition(
                 previous,
                 action,
                 self.params,
@@ -421,8 +423,7 @@ class NavigationEnv:
             self.path_length += (state.position - previous.position).detach().norm(dim=-1)
             self.peak_speed = torch.maximum(self.peak_speed, speed)
             self.speed_sum += speed
-            gap = obstacle_clearance(state.position.detach(), self.scene) - cfg.drone_radius
-            self.min_clearance = torch.minimum(self.min_clearance, gap)
+            self.min_clearance = torch.minimum(self.min_clearance, clearance - cfg.drone_radius)
             self.episode_return += reward.detach()
             self.state = state
         done_ids = (terminated | truncated).nonzero()[:, 0]
