@@ -2,6 +2,7 @@
 
     python bench/train.py --algo mad-dreamer dreamer ppo shac --preset cpu --seconds 60 --repeats 3
     python bench/train.py --algo mad-dreamer --seconds 60 --repeats 3 --baseline 05fca5f [key=value ...]
+    python bench/train.py --algo ppo mad-dreamer --seconds 60 --repeats 3 --nproc 1 2
 
 Each repeat trains a fresh run (in a temporary folder, TensorBoard off) for ``--seconds`` of wall time after its
 first update (the world-model agents first collect their prefill without updating; that phase is not timed, and
@@ -13,6 +14,11 @@ at about 3,900 env-steps/s (n_envs 256, 18x32 camera) and its DreamerV3 at about
 ``--baseline REF`` also measures the same preset at git revision ``REF`` (checked out into a temporary worktree
 and run from there, one repeat at a time, alternating with this code's repeats so that both see the same machine
 load) and prints the ratios. Trailing ``key=value`` overrides apply to this code's runs only.
+
+``--nproc N [N ...]`` measures data-parallel training instead: each repeat launches ``torchrun --standalone
+--nproc_per_node=N -m mad.cli train`` (gloo on CPU; the preset's ``env.n_envs`` and batch split over the ranks,
+``cores / N`` threads each), repeats of the world sizes alternating, and prints each world size's medians with its
+speed-up over the first one (``{"bench": "train-ranks", ...}``).
 """
 
 from __future__ import annotations
@@ -54,16 +60,21 @@ def rates(run_dir: Path) -> dict[str, float]:
     }
 
 
-def bench(algo: str, preset: str, seconds: float, repeats: int, extra: list[str] = (), first_seed: int = 0) -> dict:
-    algorithm = ALGORITHMS[algo]
-    name = f"{algorithm.presets}/{preset}"
-    base = load_config(algorithm.config, name)
+def timed_overrides(base, seconds: float, extra: list[str]) -> list[str]:
+    """The overrides of a timed run of the preset ``base`` (its config): ``seconds`` after the untimed prefill."""
     untimed = getattr(base, "prefill", 0) / PREFILL_STEPS_PER_S  # collection before the first update
     overrides = ["tensorboard=false", f"time_limit_minutes={(seconds + untimed) / 60.0}", *extra]
     if hasattr(base, "save_replay"):  # world-model agents: no replay files, no held-out scoring in the window
         overrides += ["save_replay=false", f"eval_every={10**12}", "log_every=5"]
     if getattr(base, "pretrain_updates", 0):  # a one-off world-model burst after the prefill, not the steady state
         overrides.append("pretrain_updates=0")
+    return overrides
+
+
+def bench(algo: str, preset: str, seconds: float, repeats: int, extra: list[str] = (), first_seed: int = 0) -> dict:
+    algorithm = ALGORITHMS[algo]
+    name = f"{algorithm.presets}/{preset}"
+    overrides = timed_overrides(load_config(algorithm.config, name), seconds, list(extra))
     runs = []
     for repeat in range(repeats):
         cfg = load_config(algorithm.config, name, [*overrides, f"seed={first_seed + repeat}"])
@@ -80,6 +91,49 @@ def bench(algo: str, preset: str, seconds: float, repeats: int, extra: list[str]
         "repeats": repeats,
         **{key: statistics.median(r[key] for r in runs) for key in runs[0]},
     }
+
+
+def launch_ranks(algo: str, preset: str, seconds: float, nproc: int, seed: int, extra: list[str]) -> dict:
+    """One timed repeat of ``mad train`` on ``nproc`` ranks (rates from rank 0's metrics)."""
+    algorithm = ALGORITHMS[algo]
+    base = load_config(algorithm.config, f"{algorithm.presets}/{preset}")
+    overrides = timed_overrides(base, seconds, [f"seed={seed}", *extra])
+    threads = max(1, (os.cpu_count() or 1) // nproc)
+    environment = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)}
+    with tempfile.TemporaryDirectory() as folder:
+        run = Path(folder) / "run"
+        command = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={nproc}"]
+        command += ["-m", "mad.cli", "train", "--algo", algo, "--preset", preset, "--run-dir", str(run), *overrides]
+        done = subprocess.run(command, env=environment, capture_output=True, text=True, check=False)
+        if done.returncode:
+            raise RuntimeError(f"the {nproc}-rank run failed:\n{done.stderr[-3000:]}")
+        return {**rates(run), "threads_per_rank": threads, "n_envs": base.env.n_envs}
+
+
+def scale(args: argparse.Namespace, algo: str) -> list[dict]:
+    """Alternating repeats of every world size in ``--nproc``; medians and the speed-up over the first size."""
+    runs: dict[int, list[dict]] = {n: [] for n in args.nproc}
+    for repeat in range(args.repeats):
+        for nproc in args.nproc:
+            runs[nproc].append(launch_ranks(algo, args.preset, args.seconds, nproc, repeat, args.overrides))
+    keys = ("env_steps_per_s", "updates_per_s")
+    medians = {n: {k: statistics.median(r[k] for r in rows) for k in keys} for n, rows in runs.items()}
+    first = args.nproc[0]
+    return [
+        {
+            "bench": "train-ranks",
+            "algo": algo,
+            "preset": args.preset,
+            "nproc": nproc,
+            "n_envs": rows[0]["n_envs"],
+            "threads_per_rank": rows[0]["threads_per_rank"],
+            "repeats": args.repeats,
+            **medians[nproc],
+            "updates_per_s_each": [r["updates_per_s"] for r in rows],
+            **{f"speedup_{k}": medians[nproc][k] / medians[first][k] for k in keys},
+        }
+        for nproc, rows in runs.items()
+    ]
 
 
 def baseline_repeat(worktree: Path, algo: str, preset: str, seconds: float, seed: int) -> dict:
@@ -141,12 +195,18 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--first-seed", type=int, default=0, help="seed of the first repeat (one per repeat)")
     parser.add_argument("--baseline", default="", help="git revision to measure against in the same run")
+    parser.add_argument("--nproc", type=int, nargs="+", help="world sizes to launch with torchrun and compare")
     parser.add_argument("overrides", nargs="*", help="key=value config overrides for this code's runs")
     args = parser.parse_args()
     if args.seconds <= 0 or args.repeats < 1:
         parser.error(f"--seconds must be > 0 and --repeats >= 1, got {args.seconds} and {args.repeats}")
+    if args.nproc and (min(args.nproc) < 1 or args.baseline):
+        parser.error(f"--nproc takes world sizes >= 1 (got {args.nproc}) and no --baseline")
     for algo in args.algo:
-        if args.baseline:
+        if args.nproc:
+            for row in scale(args, algo):
+                print(json.dumps(row), flush=True)
+        elif args.baseline:
             print(json.dumps(compare(args, algo)), flush=True)
         else:
             print(

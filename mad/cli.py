@@ -165,6 +165,7 @@ def _add_run_arguments(p) -> None:
     p.add_argument("--run-dir", required=True, metavar="DIR", help="output folder")
     p.add_argument("--seed", type=int, help="seed (default: the preset's)")
     p.add_argument("--resume", action="store_true", help="continue the run in --run-dir from its checkpoint")
+    p.add_argument("--device", help="where the envs and networks run: cpu or cuda[:N] (sets env.device)")
     p.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides")
 
 
@@ -178,23 +179,33 @@ def _run_trainer(
     config_class, trainer_class, presets: str, args: argparse.Namespace, algorithm: str | None = None
 ) -> int:
     """Build the run config (preset + overrides, or the saved config on --resume), train, print JSON lines; a
-    named ``algorithm`` is recorded in the run folder (``algorithm.txt``) for later resumes."""
+    named ``algorithm`` is recorded in the run folder (``algorithm.txt``) for later resumes. Under ``torchrun``
+    every rank trains its share and rank 0 prints and writes (:mod:`mad.utils.distributed`)."""
     from pathlib import Path
 
     from mad.algos.run import CONFIG
     from mad.config import load_config
+    from mad.utils.distributed import shutdown
 
     overrides = list(args.overrides) + ([f"seed={args.seed}"] if args.seed is not None else [])
+    overrides += [f"env.device={args.device}"] if args.device else []
     if args.resume:  # the saved config is the run's; overrides may only extend it (e.g. env_steps)
         cfg = load_config(config_class, Path(args.run_dir) / CONFIG, overrides)
     else:
         cfg = load_config(config_class, f"{presets}/{args.preset}", overrides)
-    trainer = trainer_class(cfg, args.run_dir, resume=args.resume)
-    if algorithm is not None:
-        (Path(args.run_dir) / ALGORITHM_FILE).write_text(algorithm + "\n")
-    print(_json({"run_dir": args.run_dir, "parameters": trainer.parameter_counts()}))
-    evaluation = trainer.train()
-    print(_json({"env_steps": trainer.env_steps, "updates": trainer.updates, **evaluation}))
+    try:
+        trainer = trainer_class(cfg, args.run_dir, resume=args.resume)
+        main = trainer.world.main
+        if algorithm is not None and main:
+            (Path(args.run_dir) / ALGORITHM_FILE).write_text(algorithm + "\n")
+        if main:
+            print(_json({"run_dir": args.run_dir, "world_size": trainer.world.size,
+                         "parameters": trainer.parameter_counts()}))  # fmt: skip
+        evaluation = trainer.train()
+        if main:
+            print(_json({"env_steps": trainer.env_steps, "updates": trainer.updates, **evaluation}))
+    finally:
+        shutdown()
     return 0
 
 
@@ -243,17 +254,42 @@ def _add_sweep(commands) -> None:
     p.add_argument("--threads", type=int, default=1, help="intra-op threads per seed (default: %(default)s)")
     p.add_argument("--root", default="runs", metavar="DIR", help="where the seed folders go (default: %(default)s)")
     p.add_argument("--name", help="sweep name (default: ALGO-PRESET)")
+    p.add_argument(
+        "--launcher",
+        choices=("processes", "slurm"),
+        default="processes",
+        help="processes: run the seeds here, --parallel at a time; slurm: submit one job per seed with submitit "
+        "(pip install 'mad[slurm]'; job logs in ROOT/slurm) and return (default: %(default)s)",
+    )
+    p.add_argument("--partition", help="slurm: partition")
+    p.add_argument("--time-minutes", type=int, default=240, help="slurm: job time limit (default: %(default)s)")
+    p.add_argument("--gpus", type=int, default=0, help="slurm: GPUs per job (default: %(default)s)")
+    p.add_argument("--cpus", type=int, default=4, help="slurm: CPU cores per job (default: %(default)s)")
     p.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides")
     p.set_defaults(func=_cmd_sweep)
 
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
-    from mad.algos.sweep import parse_seeds, run_sweep, seed_runs
+    from pathlib import Path
+
+    from mad.algos.sweep import parse_seeds, run_sweep, seed_runs, submit_sweep
 
     if args.threads < 1:
         raise ValueError(f"--threads must be >= 1, got {args.threads}")
     runs = seed_runs(args.algo, args.preset, parse_seeds(args.seeds), args.root, args.name or f"{args.algo}-"
                      f"{args.preset}", list(args.overrides))  # fmt: skip
+    if args.launcher == "slurm":
+        if args.time_minutes < 1 or args.cpus < 1 or args.gpus < 0:
+            raise ValueError("--time-minutes and --cpus must be >= 1, --gpus >= 0")
+        parameters = {"timeout_min": args.time_minutes, "gpus_per_node": args.gpus, "cpus_per_task": args.cpus}
+        if args.partition:
+            parameters["slurm_partition"] = args.partition
+        jobs = submit_sweep(runs, Path(args.root) / "slurm", args.threads, parameters)
+        submitted = [
+            {"seed": run.seed, "run_dir": str(run.run_dir), "job": job} for run, job in zip(runs, jobs, strict=True)
+        ]
+        print(_json({"sweep": submitted}))
+        return 0
     codes = run_sweep(runs, args.parallel, args.threads)
     summary = [{"seed": run.seed, "run_dir": str(run.run_dir), "resumed": "--resume" in run.argv,
                 "exit_code": codes[run.seed], "log": str(run.log)} for run in runs]  # fmt: skip
@@ -334,12 +370,13 @@ def _add_scene_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=12345, help="scene seed (default: %(default)s, unseen in training)")
     p.add_argument("--out", metavar="FILE.json", help="also write the JSON here")
     p.add_argument("--plot", metavar="FILE.png", help="trajectory figure of 4 episodes")
+    p.add_argument("--device", default="cpu", help="where the episodes fly: cpu or cuda[:N] (default: %(default)s)")
 
 
 def eval_env_config(env, args: argparse.Namespace):
     """The run's env config ``env`` with the scene, sparsity, obstacle count, side margin and walls, speed, success
-    rule and seed asked for (no grid maps: agents act on depth and proprioception; no simulator gradients; no
-    curriculum)."""
+    rule, seed and device asked for (no grid maps: agents act on depth and proprioception; no simulator
+    gradients; no curriculum). A run trained on a GPU evaluates on the CPU by default."""
     import dataclasses
 
     scene = env.scene
@@ -359,14 +396,14 @@ def eval_env_config(env, args: argparse.Namespace):
 
     return dataclasses.replace(
         env, scene=scene, max_speed=max_speed, success_rule=rule, seed=args.seed, grid_maps=False, differentiable=False,
-        curriculum=CurriculumConfig(),
+        curriculum=CurriculumConfig(), device=args.device,
     )  # fmt: skip
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
     from mad.algos.checkpoints import load_agent
 
-    policy, cfg = load_agent(args.checkpoint, latent=args.latent)
+    policy, cfg = load_agent(args.checkpoint, args.device, latent=args.latent)
     source = {"checkpoint": args.checkpoint, **({"latent": args.latent} if args.latent else {})}
     return _score(policy, eval_env_config(cfg.env, args), args, source)
 

@@ -3,6 +3,8 @@
 - The suite uses small batches, where intra-op threading only adds overhead on a shared 2-core machine.
 - Hypothesis runs derandomized, so a failure reproduces on every run.
 - ``trivial_task``: the task every learner's learning test solves, and a before / after evaluation of a trainer.
+- ``device``: the tests that hold on any device take it; they run on the CPU and, where CUDA is present, again on
+  the GPU (marker ``cuda``: ``pytest -m cuda`` runs only those), comparing against CPU oracles.
 - Learning tests (marker ``learning``) take a ``learning_seed``: seed 0 by default, a sweep with
   ``--learning-seeds 0-7``; ``--learning-log=F.jsonl`` appends each run's figures to a file, and
   ``--frozen-learners`` turns every optimiser step into a no-op, the control under which each of them must fail.
@@ -35,6 +37,7 @@ def pytest_configure(config):
         "markers", "learning(minutes=1): trains an agent or a model and asserts that it improved (~minutes on a core)"
     )
     config.addinivalue_line("markers", "heavy: takes tens of seconds; scheduled right after the learning tests")
+    config.addinivalue_line("markers", "cuda: the CUDA run of a device-independent test (skipped without a GPU)")
 
 
 def _seeds(text: str) -> list[int]:
@@ -64,6 +67,20 @@ def pytest_collection_modifyitems(config, items):
         return (learning is None, -(learning.kwargs.get("minutes", 1) if learning else 0), heavy is None)
 
     items.sort(key=key)
+
+
+@pytest.fixture(
+    params=[
+        pytest.param("cpu"),
+        pytest.param(
+            "cuda",
+            marks=[pytest.mark.cuda, pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")],
+        ),
+    ]
+)
+def device(request) -> torch.device:
+    """The device a device-independent test runs on: the CPU, and CUDA when present."""
+    return torch.device(request.param)
 
 
 @pytest.fixture(autouse=True)

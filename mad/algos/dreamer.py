@@ -33,6 +33,7 @@ from mad.models.distributions import TwoHot
 from mad.models.networks import MLP
 from mad.models.rssm import State, stack
 from mad.models.world_model import WorldModel
+from mad.utils.distributed import all_concat, optimizer_step
 
 ACTOR_GRADIENTS = ("reinforce", "dynamics")
 START_SOURCES = ("replay", "batch")
@@ -129,7 +130,7 @@ class ReturnNormaliser(nn.Module):
 
     @torch.no_grad()
     def update(self, returns: Tensor) -> Tensor:
-        flat = returns.detach().flatten().float()
+        flat = all_concat(returns.detach().flatten().float())  # (every rank's returns: the same percentiles)
         low, high = torch.quantile(flat, 0.05), torch.quantile(flat, 0.95)
         keep = self.decay if bool(self.seen) else 0.0
         self.low.mul_(keep).add_((1 - keep) * low)
@@ -309,10 +310,8 @@ class ActorCritic(nn.Module):
         return metrics
 
     def _actor_step(self) -> Tensor:
-        """Clip the actor's gradients and step its optimiser; returns the gradient norm before clipping."""
-        norm = nn.utils.clip_grad_norm_(self.actor.parameters(), self.cfg.grad_clip)
-        self.actor_optimizer.step()
-        return norm
+        """Average (over ranks) and clip the actor's gradients, step its optimiser; the norm before clipping."""
+        return optimizer_step(self.actor_optimizer, self.actor.parameters(), self.cfg.grad_clip)
 
     def _critic_step(self, feature: Tensor, returns: Tensor, weight: Tensor) -> dict[str, Tensor]:
         """Two-hot regression of the critic on ``returns`` [B, H] of the states ``feature[:, :-1]``, pulled
@@ -327,8 +326,7 @@ class ActorCritic(nn.Module):
         _check_finite("agent/critic_loss", critic_loss)
         self.critic_optimizer.zero_grad(set_to_none=True)
         critic_loss.backward()
-        critic_norm = nn.utils.clip_grad_norm_(self.critic.parameters(), cfg.grad_clip)
-        self.critic_optimizer.step()
+        critic_norm = optimizer_step(self.critic_optimizer, self.critic.parameters(), cfg.grad_clip)
         with torch.no_grad():
             for slow, fast in zip(self.slow_critic.parameters(), self.critic.parameters(), strict=True):
                 slow.lerp_(fast, cfg.slow_critic_mix)

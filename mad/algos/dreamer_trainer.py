@@ -59,7 +59,11 @@ class DreamerTrainer(WorldModelTrainer):
     def build_agent(self) -> None:
         features, actions = self.model.rssm.feature_size, self.spaces.actions
         self.agent = ActorCritic(self.cfg.agent, features, actions, hover_action(self.env)).to(self.env.device)
+        self.starts = self.world.share("agent.starts", self.cfg.agent.starts)  # this rank's imagined rollouts
         self.validator = Validator(self.cfg.validation, self.cfg.env, self.run_dir)
+
+    def modules(self) -> dict[str, torch.nn.Module]:
+        return {**super().modules(), "agent": self.agent}
 
     def validate(self, final: bool) -> dict[str, float]:
         """Validation flights of the mean-action policy on the posterior (what ``mad eval`` flies) once the prefill
@@ -110,13 +114,14 @@ class DreamerTrainer(WorldModelTrainer):
         """The start states [S] of this update's imagined rollouts (``agent.starts_from``): the last posterior of
         ``agent.starts`` fresh replay windows of ``agent.context`` entries, or up to ``agent.starts`` distinct
         posteriors of the world-model batch (``posterior`` [B, T]) at least ``agent.context - 1`` entries into
-        their episode (a row's first entry counts as an episode start: the filter starts there)."""
+        their episode (a row's first entry counts as an episode start: the filter starts there); each rank
+        imagines its share of ``agent.starts``."""
         agent = self.cfg.agent
         if agent.starts_from == "batch":
             rows, steps = (steps_into_episode(batch["is_first"]) >= agent.context - 1).nonzero(as_tuple=True)
-            pick = torch.randperm(rows.numel(), generator=self.generator)[: agent.starts].to(rows.device)
+            pick = torch.randperm(rows.numel(), generator=self.generator)[: self.starts].to(rows.device)
             return index(posterior, (rows[pick], steps[pick]))
-        windows = self.replay.sample(agent.starts, agent.context, self.generator, keys=OBSERVE_KEYS)
+        windows = self.replay.sample(self.starts, agent.context, self.generator, keys=OBSERVE_KEYS)
         with torch.no_grad():
             filtered, _ = self.model.observe(windows)
         return index(filtered, (slice(None), -1))

@@ -32,6 +32,7 @@ from mad.config import ConfigError, check_range, from_dict, to_dict
 from mad.envs.navigation import NavigationEnv
 from mad.models.distributions import symlog
 from mad.models.world_model import TARGET_VELOCITY, Spaces, WorldModel, WorldModelConfig
+from mad.utils.distributed import SINGLE, World, broadcast_modules
 
 
 @dataclass
@@ -71,20 +72,23 @@ class MADFeatures:
     and updates. Use: :meth:`start` after ``env.reset``, :meth:`observe` before choosing actions, :meth:`record`
     after every ``env.step``, :meth:`train` when the caller wants due updates run."""
 
-    def __init__(self, cfg: MADFeaturesConfig, env: NavigationEnv, seed: int, run_dir: Path):
+    def __init__(self, cfg: MADFeaturesConfig, env: NavigationEnv, seed: int, run_dir: Path, world: World = SINGLE):
         self.cfg, self.env, self.run_dir = cfg, env, run_dir
         spaces = env_spaces(env.cfg)
         self.trainable = not cfg.checkpoint
+        self.batch_size = world.share("mad.batch_size", cfg.batch_size)  # this rank's rows of each update
+        self.world_size = world.size
         if self.trainable:
             self.model = WorldModel(cfg.model, spaces).to(env.device)
             if cfg.init_from:  # (a resumed run then loads its own weights over these)
                 initialise_world_model(self.model, cfg.init_from, spaces, env.device, "mad.init_from")
+            broadcast_modules(self.model)
             self.optimizer = torch.optim.Adam(self.model.parameters(), lr=cfg.model.lr, eps=cfg.model.eps)
-            self.replay = build_replay(cfg.replay.capacity, env, spaces)
+            self.replay = build_replay(cfg.replay.capacity // world.size, env, spaces)
             self.writer = ReplayWriter(env, self.replay)
         else:
             self.model = load_frozen_world_model(cfg.checkpoint, spaces, env.device)
-        self.generator = torch.Generator().manual_seed(seed + 11)
+        self.generator = torch.Generator().manual_seed(world.seed(seed + 11))
         self.collected = 0  # env steps recorded
         self.updates = 0
         self.state = self.model.rssm.initial(env.n_envs, env.device)
@@ -116,19 +120,19 @@ class MADFeatures:
             self.is_first[info["episode"]["env_ids"]] = True
         if self.trainable:
             self.writer.record(action, obs, reward, terminated, info)
-        self.collected += self.env.n_envs
+        self.collected += self.env.n_envs * self.world_size  # (all ranks')
 
     def train(self) -> list[dict[str, Tensor]]:
         """Run the world-model updates due at the replay ratio (none when frozen); their metrics."""
         if not self.trainable:
             return []
         cfg = self.cfg
-        entries = cfg.batch_size * cfg.sequence_length
+        entries = cfg.batch_size * cfg.sequence_length  # (all ranks')
         due = updates_due(cfg.replay_ratio, self.collected, cfg.prefill, entries, self.updates)
         metrics = []
         for _ in range(max(0, due)):
             batch = self.replay.sample(
-                cfg.batch_size, cfg.sequence_length, self.generator, cfg.replay.terminal_fraction
+                self.batch_size, cfg.sequence_length, self.generator, cfg.replay.terminal_fraction
             )
             where = f"world-model update {self.updates}"
             metrics.append(world_model_step(self.model, self.optimizer, batch, where, self.run_dir)[0])
@@ -145,15 +149,16 @@ class MADFeatures:
         }
         if self.trainable:
             out["optimizer"] = self.optimizer.state_dict()
-            out["generator"] = self.generator.get_state()
         return out
 
     def load_state_dict(self, state: dict) -> None:
+        """Load :meth:`state_dict` (the sampling generator is per rank: the trainer's local state holds it)."""
         self.model.load_state_dict(state["model"])
         self.collected, self.updates = int(state["collected"]), int(state["updates"])
         if self.trainable:
             self.optimizer.load_state_dict(state["optimizer"])
-            self.generator.set_state(state["generator"])
+            if "generator" in state:  # (runs saved before distributed training kept it here)
+                self.generator.set_state(state["generator"])
 
 
 class FeatureActor(nn.Module):

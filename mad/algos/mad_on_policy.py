@@ -14,7 +14,7 @@ from torch import Tensor, nn
 from mad.algos.collect import hover_action
 from mad.algos.features import FeatureActor, MADFeatures, MADFeaturesConfig
 from mad.algos.ppo_trainer import PPOTrainConfig, PPOTrainer
-from mad.algos.run import REPLAY
+from mad.algos.run import replay_path
 from mad.algos.shac_trainer import SHACTrainConfig, SHACTrainer
 from mad.config import ConfigError
 from mad.envs.navigation import NavigationConfig
@@ -55,7 +55,7 @@ class MADPerception:
     mad: MADFeatures
 
     def build(self) -> None:
-        self.mad = MADFeatures(self.cfg.mad, self.env, self.cfg.seed, self.run_dir)
+        self.mad = MADFeatures(self.cfg.mad, self.env, self.cfg.seed, self.run_dir, self.world)
         super().build()
 
     def build_actor(self) -> nn.Module:
@@ -83,18 +83,28 @@ class MADPerception:
         counts["world_model"] = sum(p.numel() for p in self.mad.model.parameters())
         return counts
 
+    def local_state(self) -> dict:
+        return {**super().local_state(), "mad_generator": self.mad.generator.get_state()}
+
+    def load_local_state(self, state: dict) -> None:
+        super().load_local_state(state)
+        if "mad_generator" in state:  # (older runs kept it in the "mad" entry)
+            self.mad.generator.set_state(state["mad_generator"])
+
     def payload(self) -> dict:
         return {**super().payload(), "mad": self.mad.state_dict()}
 
-    def save(self) -> Path:
+    def save(self) -> Path | None:
         if self.mad.trainable:
-            save_checkpoint(self.run_dir / REPLAY, {"kind": "replay", "replay": self.mad.replay.state_dict()})
+            state = {"kind": "replay", "replay": self.mad.replay.state_dict()}
+            save_checkpoint(replay_path(self.run_dir, self.world), state)
         return super().save()
 
     def _load(self, path: Path) -> None:
+        payload = load_checkpoint(path, self.env.device)
+        self.mad.load_state_dict(payload["mad"])  # (before the local state: it may hold an older run's generator)
         super()._load(path)
-        self.mad.load_state_dict(load_checkpoint(path, self.env.device)["mad"])
-        replay = self.run_dir / REPLAY
+        replay = replay_path(self.run_dir, self.world)
         if self.mad.trainable and replay.is_file():
             self.mad.replay.load_state_dict(load_checkpoint(replay, self.env.device)["replay"])
 

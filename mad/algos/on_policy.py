@@ -3,7 +3,8 @@
 A subclass builds its networks and optimisers, names them in :meth:`OnPolicyTrainer.modules` /
 :meth:`OnPolicyTrainer.optimizers` (so checkpoints and resume cover them) and implements
 :meth:`OnPolicyTrainer.iteration` (collect some env steps, update, return metrics). Checkpoints are written
-atomically every ``checkpoint_minutes`` and at the end; ``--resume`` continues with fresh episodes.
+atomically every ``checkpoint_minutes`` and at the end; ``--resume`` continues with fresh episodes. Under
+``torchrun`` each rank steps its share of ``env.n_envs`` (:mod:`mad.utils.distributed`); rank 0 logs and saves.
 """
 
 from __future__ import annotations
@@ -16,10 +17,11 @@ import torch
 from torch import Tensor, nn
 from tqdm import tqdm
 
-from mad.algos.run import CHECKPOINT, EpisodeStats, RunClock, prepare_run_dir, progress_postfix
+from mad.algos.run import CHECKPOINT, EpisodeStats, RunClock, prepare_run_dir, progress_postfix, rank_state
 from mad.config import check_range, to_dict
 from mad.envs.navigation import NavigationConfig, NavigationEnv
 from mad.utils.checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
+from mad.utils.distributed import broadcast_modules, init_world
 from mad.utils.metrics import MetricLogger
 
 
@@ -59,17 +61,21 @@ class OnPolicyTrainer:
 
     def __init__(self, cfg: OnPolicyTrainConfig, run_dir: str | Path, resume: bool = False):
         self.cfg, self.run_dir = cfg, Path(run_dir)
-        checkpoint_path = prepare_run_dir(run_dir, cfg, resume)
-        torch.manual_seed(cfg.seed)
-        self.env = NavigationEnv(cfg.env)
+        self.world = init_world(cfg.env.device)
+        checkpoint_path = prepare_run_dir(run_dir, cfg, resume, self.world)
+        torch.manual_seed(cfg.seed)  # the same networks on every rank
+        self.env = NavigationEnv(self.world.local_env(cfg.env))
         self.build()
+        broadcast_modules(*self.modules().values())
+        if self.world.rank:  # the other ranks sample their own noise (rank 0 keeps the single-process stream)
+            torch.manual_seed(self.world.seed(cfg.seed))
         self.env_steps, self.updates, self.train_seconds = 0, 0, 0.0
         if resume:
             self._load(checkpoint_path)
         self.obs = self.env.reset()
         self.after_reset(self.obs)
         self.stats = EpisodeStats()
-        self.logger = MetricLogger(self.run_dir, tensorboard=cfg.tensorboard)
+        self.logger = MetricLogger(self.run_dir, tensorboard=cfg.tensorboard, enabled=self.world.main)
 
     # ------------------------------------------------------------------------------------ subclass hooks
     def build(self) -> None:
@@ -83,7 +89,7 @@ class OnPolicyTrainer:
         raise NotImplementedError
 
     def iteration(self) -> dict[str, Tensor]:
-        """Collect env steps (counting them in ``env_steps``), update once, return the metrics."""
+        """Collect env steps (counting all ranks' together in ``env_steps``), update once, return the metrics."""
         raise NotImplementedError
 
     def parameter_counts(self) -> dict[str, int]:
@@ -103,6 +109,15 @@ class OnPolicyTrainer:
         """Called after every ``env.step(action)`` (m/s^2) with what it returned."""
 
     # ------------------------------------------------------------------------------------------ checkpoints
+    def local_state(self) -> dict:
+        """What differs between the ranks of a distributed run: the RNG stream and the env's curriculum."""
+        return {"rng": rng_state(), "curriculum": self.env.curriculum.state_dict()}
+
+    def load_local_state(self, state: dict) -> None:
+        set_rng_state(state["rng"])
+        if "curriculum" in state:  # (runs saved before the curriculum existed have none)
+            self.env.load_curriculum(state["curriculum"])
+
     def payload(self) -> dict:
         return {
             "kind": self.kind,
@@ -112,12 +127,16 @@ class OnPolicyTrainer:
             "env_steps": self.env_steps,
             "updates": self.updates,
             "train_seconds": self.train_seconds,
-            "rng": rng_state(),
-            "curriculum": self.env.curriculum.state_dict(),
+            "world_size": self.world.size,
+            **self.local_state(),
         }
 
-    def save(self) -> Path:
-        return save_checkpoint(self.run_dir / CHECKPOINT, self.payload())
+    def save(self) -> Path | None:
+        """Write the checkpoint (rank 0, with every rank's :meth:`local_state`); every rank calls this."""
+        ranks = self.world.gather(self.local_state())
+        if not self.world.main:
+            return None
+        return save_checkpoint(self.run_dir / CHECKPOINT, {**self.payload(), "ranks": ranks[1:]})
 
     def _load(self, path: Path) -> None:
         payload = load_checkpoint(path, self.env.device, resumable=True)
@@ -127,22 +146,22 @@ class OnPolicyTrainer:
             optimizer.load_state_dict(payload["optimizers"][name])
         self.env_steps, self.updates = int(payload["env_steps"]), int(payload["updates"])
         self.train_seconds = float(payload["train_seconds"])
-        set_rng_state(payload["rng"])
-        if "curriculum" in payload:  # (runs saved before the curriculum existed have none)
-            self.env.load_curriculum(payload["curriculum"])
+        self.load_local_state(rank_state(payload, self.world, path))
 
     # --------------------------------------------------------------------------------------------- training
     def train(self, progress: bool | None = None) -> dict[str, float]:
         """Run until ``env_steps`` (or the time limit); returns the last logged record."""
         cfg = self.cfg
-        bar = tqdm(total=cfg.env_steps, initial=self.env_steps, unit="step", disable=progress is False)
+        bar = tqdm(
+            total=cfg.env_steps, initial=self.env_steps, unit="step", disable=progress is False or not self.world.main
+        )
         clock = RunClock(
             cfg.time_limit_minutes, cfg.checkpoint_minutes, self.env_steps, self.updates, self.train_seconds
         )
         logged: dict[str, float] = {}
         try:
             with clock.stop_on_signal():
-                while self.env_steps < cfg.env_steps and clock.running():
+                while self.env_steps < cfg.env_steps and self.world.agree(clock.running()):
                     before = self.env_steps
                     metrics = self.iteration()
                     self.updates += 1
@@ -153,12 +172,12 @@ class OnPolicyTrainer:
                         metrics.update(clock.throughput(self.env_steps, self.updates))
                         logged = self.logger.log(self.env_steps, metrics)
                         bar.set_postfix(progress_postfix(logged, self.updates))
-                    if clock.checkpoint_due():
+                    if self.world.agree(clock.checkpoint_due()):
                         self.train_seconds = clock.train_seconds()
                         self.save()
                 self.train_seconds = clock.train_seconds()
                 self.save()
-                if clock.stop_requested:
+                if clock.stop_requested and self.world.main:
                     bar.write(f"stopped on request at {self.env_steps} env steps; resume with --resume", sys.stderr)
         finally:
             bar.close()

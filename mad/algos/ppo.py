@@ -22,6 +22,7 @@ from mad.algos.dreamer import init_mean_bias
 from mad.config import check_range
 from mad.models.distributions import symlog
 from mad.models.networks import MLP, DepthEncoder
+from mad.utils.distributed import all_moments
 
 
 @dataclass
@@ -108,7 +109,7 @@ class RunningMeanStd(nn.Module):
 
     @torch.no_grad()
     def update(self, x: Tensor) -> None:
-        batch_mean, batch_var, n = x.mean(), x.var(unbiased=False), x.numel()
+        batch_mean, batch_var, n = all_moments(x)  # (of every rank's batch)
         total = self.count + n
         delta = batch_mean - self.mean
         self.var.copy_((self.var * self.count + batch_var * n + delta**2 * self.count * n / total) / total)

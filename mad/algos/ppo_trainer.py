@@ -16,6 +16,7 @@ from mad.algos.on_policy import OnPolicyTrainConfig, OnPolicyTrainer, check_fini
 from mad.algos.ppo import DepthActor, PPOConfig, PrivilegedCritic, RunningMeanStd, clipped_policy_loss, gae
 from mad.config import ConfigError
 from mad.envs.navigation import NavigationEnv
+from mad.utils.distributed import optimizer_step, standardise
 
 
 @dataclass
@@ -112,7 +113,7 @@ class PPOTrainer(OnPolicyTrainer):
             self.stats.add(info)
             self.obs = obs
         rollout = {key: torch.stack(value) for key, value in out.items()}
-        self.env_steps += steps * env.n_envs
+        self.env_steps += steps * self.cfg.env.n_envs  # (all ranks)
         return rollout
 
     def update(self, rollout: dict[str, Tensor]) -> dict[str, Tensor]:
@@ -146,7 +147,7 @@ class PPOTrainer(OnPolicyTrainer):
         agent = self.cfg.agent
         policy = self.actor(batch)
         log_prob = policy.log_prob(batch["action"])
-        advantage = (batch["advantage"] - batch["advantage"].mean()) / (batch["advantage"].std() + 1e-8)
+        advantage = standardise(batch["advantage"])  # (over the minibatch's rows on all ranks)
         policy_loss = clipped_policy_loss(log_prob, batch["log_prob"], advantage, agent.clip)
         value_loss = 0.5 * (self.critic(batch) - batch["target"]).square().mean()
         entropy = policy.entropy().mean()
@@ -154,9 +155,7 @@ class PPOTrainer(OnPolicyTrainer):
         check_finite({"loss/total": loss.detach()}, self.updates, self.run_dir)  # before the step spoils the actor
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
-        parameters = [*self.actor.parameters(), *self.critic.parameters()]
-        norm = torch.nn.utils.clip_grad_norm_(parameters, agent.grad_clip)
-        self.optimizer.step()
+        norm = optimizer_step(self.optimizer, [*self.actor.parameters(), *self.critic.parameters()], agent.grad_clip)
         with torch.no_grad():
             kl = (batch["log_prob"] - log_prob).mean()
             clipped = ((log_prob - batch["log_prob"]).exp() - 1.0).abs().gt(agent.clip).float().mean()

@@ -106,25 +106,33 @@ class Replay:
         """``batch`` windows of ``length`` consecutive entries [batch, length, ...] (maps unpacked to bool); the
         first ``round(terminal_fraction * batch)`` of them end at a stored termination while there is one (the
         window starts at the env's oldest entry if the termination is closer to it than ``length``). ``keys``:
-        gather only these (e.g. no maps for a model that only filters the observations); the draw is the same."""
+        gather only these (e.g. no maps for a model that only filters the observations); the draw is the same.
+        The draw runs on the host (``generator``: a CPU generator, whatever the replay's device)."""
         filled = self.count.clamp(max=self.length)
-        starts = (filled - length + 1).clamp_min(0)  # valid window starts per env
+        starts = (filled - length + 1).clamp_min(0).cpu()  # valid window starts per env (drawn on the host)
         if length > self.length or int(starts.sum()) == 0:
             raise ValueError(f"replay holds no window of {length} entries yet (per env: at most {self.length})")
-        pick = torch.multinomial(starts.double(), batch, replacement=True, generator=generator).to(self.device)
-        offset = (torch.rand(batch, generator=generator).to(self.device) * starts[pick]).long()
+        pick = torch.multinomial(starts.double(), batch, replacement=True, generator=generator)
+        offset = (torch.rand(batch, generator=generator) * starts[pick]).long()
+        pick, offset = self._upload(pick), self._upload(offset)
         n_terminal = round(terminal_fraction * batch)
         if n_terminal:
             env, age = self._terminations()
             fits = starts[env] > 0  # age < filled, so a window ending there fits once the env holds a window
             env, age = env[fits], age[fits]
             if env.numel():
-                chosen = torch.randint(env.numel(), (n_terminal,), generator=generator).to(self.device)
+                chosen = self._upload(torch.randint(env.numel(), (n_terminal,), generator=generator))
                 pick[:n_terminal] = env[chosen]
                 offset[:n_terminal] = (age[chosen] - length + 1).clamp_min(0)
         out = self._gather(pick, offset, length, keys)
         out["is_first"][:, 0] = True  # the model starts each window from its initial state
         return out
+
+    def _upload(self, indices: Tensor) -> Tensor:
+        """Host-drawn indices on the replay's device (from pinned memory, without blocking, on a GPU)."""
+        if self.device.type != "cuda":
+            return indices.to(self.device)
+        return indices.pin_memory().to(self.device, non_blocking=True)
 
     def _terminations(self) -> tuple[Tensor, Tensor]:
         """Every stored termination as (env, position in that env's history counted from its oldest entry)."""

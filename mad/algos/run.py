@@ -13,7 +13,8 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
-from mad.config import save_config
+from mad.config import ConfigError, save_config
+from mad.utils.distributed import SINGLE, World
 
 CHECKPOINT = "checkpoint.pt"
 REPLAY = "replay.pt"
@@ -32,18 +33,39 @@ EPISODE_KEYS = (
 )
 
 
-def prepare_run_dir(run_dir: str | Path, cfg, resume: bool) -> Path:
-    """Create ``run_dir`` and write the resolved config beside the run; returns the checkpoint path. A new run
-    refuses a folder that holds one; ``resume`` needs its checkpoint."""
+def prepare_run_dir(run_dir: str | Path, cfg, resume: bool, world: World = SINGLE) -> Path:
+    """Create ``run_dir`` and write the resolved config beside the run (rank 0); returns the checkpoint path. A
+    new run refuses a folder that holds one; ``resume`` needs its checkpoint."""
     run_dir = Path(run_dir)
     checkpoint = run_dir / CHECKPOINT
     if resume and not checkpoint.is_file():
         raise FileNotFoundError(f"--resume: no checkpoint at {str(checkpoint)!r}")
     if not resume and checkpoint.is_file():
         raise ValueError(f"{str(run_dir)!r} already holds a run; pass --resume or choose another --run-dir")
-    run_dir.mkdir(parents=True, exist_ok=True)
-    save_config(cfg, run_dir / CONFIG)
+    world.barrier()  # (every rank checked the folder before rank 0 writes into it)
+    if world.main:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        save_config(cfg, run_dir / CONFIG)
+    world.barrier()
     return checkpoint
+
+
+def replay_path(run_dir: Path, world: World) -> Path:
+    """Where this rank's replay is saved: ``replay.pt`` (rank 0), ``replay-rank<r>.pt`` (the others)."""
+    return run_dir / (REPLAY if world.main else f"replay-rank{world.rank}.pt")
+
+
+def rank_state(payload: dict, world: World, path: Path) -> dict:
+    """The per-rank training state (RNG streams, curriculum) of this rank in a checkpoint written by a run of the
+    same world size: rank 0's at the top level, the others' in ``payload["ranks"]``. A run resumes at the world
+    size it was saved with (each rank's replay and RNG streams belong to its own slice of the envs)."""
+    saved = int(payload.get("world_size", 1))
+    if saved != world.size:
+        raise ConfigError(
+            f"--resume: {str(path)!r} was saved by a run of {saved} rank(s); relaunch it with "
+            f"torchrun --nproc_per_node={saved} (this launch has {world.size})"
+        )
+    return payload if world.main else payload["ranks"][world.rank - 1]
 
 
 class RunClock:

@@ -17,6 +17,7 @@ from mad.algos.ppo_trainer import build_critic, build_depth_actor
 from mad.algos.shac import SHACConfig, shac_actor_loss, td_lambda_targets
 from mad.config import ConfigError
 from mad.envs.navigation import NavigationConfig
+from mad.utils.distributed import optimizer_step
 
 
 @dataclass
@@ -69,14 +70,13 @@ class SHACTrainer(OnPolicyTrainer):
             dones.append(terminated | truncated)
             self.stats.add(info)
             self.obs = obs
-        self.env_steps += agent.horizon * env.n_envs
+        self.env_steps += agent.horizon * self.cfg.env.n_envs  # (all ranks)
         reward, next_value, done = torch.stack(rewards), torch.stack(next_values), torch.stack(dones)
         actor_loss = shac_actor_loss(reward, next_value, done, agent.gamma)
         check_finite({"loss/actor": actor_loss.detach()}, self.updates, self.run_dir)
         self.actor_optimizer.zero_grad(set_to_none=True)
         actor_loss.backward()
-        actor_norm = nn.utils.clip_grad_norm_(self.actor.parameters(), agent.grad_clip)
-        self.actor_optimizer.step()
+        actor_norm = optimizer_step(self.actor_optimizer, self.actor.parameters(), agent.grad_clip)
         critic_loss = self._fit_critic(
             torch.stack(privileged),
             td_lambda_targets(reward.detach(), next_value.detach(), done, agent.gamma, agent.lam),
@@ -101,8 +101,7 @@ class SHACTrainer(OnPolicyTrainer):
                 loss = (self.critic({"privileged": states[pick]}) - targets[pick]).square().mean()
                 self.critic_optimizer.zero_grad(set_to_none=True)
                 loss.backward()
-                nn.utils.clip_grad_norm_(self.critic.parameters(), agent.grad_clip)
-                self.critic_optimizer.step()
+                optimizer_step(self.critic_optimizer, self.critic.parameters(), agent.grad_clip)
                 losses.append(loss.detach())
         with torch.no_grad():
             for target, source in zip(self.target_critic.parameters(), self.critic.parameters(), strict=True):

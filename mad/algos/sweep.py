@@ -4,6 +4,9 @@ Seed ``N`` of a sweep named ``NAME`` trains in ``ROOT/NAME-seedN`` (the folder g
 expects), its output in ``ROOT/NAME-seedN.log``. A seed whose folder already holds a checkpoint is resumed
 (``--resume``: the run's saved config, the overrides extending it), so rerunning an interrupted sweep continues
 its unfinished seeds and leaves the finished ones, which stop at once, as they are.
+
+On a cluster, :func:`submit_sweep` hands the same commands to a scheduler through submitit (one Slurm job per
+seed; ``pip install 'mad[slurm]'``) instead of running them here.
 """
 
 from __future__ import annotations
@@ -62,12 +65,35 @@ def seed_runs(algo: str, preset: str, seeds: list[int], root: Path, name: str, o
     return runs
 
 
+def thread_environment(threads: int) -> dict[str, str]:
+    """The environment of a seed's process: this one's, with ``threads`` intra-op threads."""
+    return {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)}
+
+
+def submit_sweep(
+    runs: list[SeedRun], folder: Path, threads: int, parameters: dict, cluster: str | None = None
+) -> list[str]:
+    """Submit every seed's command as one job through submitit (``cluster``: None picks Slurm where it is
+    installed; ``"local"`` runs the jobs as local processes, what the tests use) with the executor
+    ``parameters`` (e.g. ``slurm_partition``, ``timeout_min``, ``gpus_per_node``, ``cpus_per_task``); returns the
+    job ids. Each job's output goes to submitit's logs in ``folder``."""
+    try:
+        import submitit
+    except ImportError as error:
+        raise RuntimeError("--launcher slurm needs submitit: pip install 'mad[slurm]'") from error
+    executor = submitit.AutoExecutor(folder=folder, cluster=cluster)
+    executor.update_parameters(**parameters)
+    env = thread_environment(threads)
+    jobs = [executor.submit(submitit.helpers.CommandFunction(run.argv, env=env)) for run in runs]
+    return [job.job_id for job in jobs]
+
+
 def run_sweep(runs: list[SeedRun], parallel: int, threads: int = 1, poll_seconds: float = 1.0) -> dict[int, int]:
     """Run the seeds' commands, at most ``parallel`` at once, each with ``threads`` intra-op threads; returns
     every seed's exit code (0: finished)."""
     if parallel < 1:
         raise ValueError(f"--parallel must be >= 1, got {parallel}")
-    env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)}
+    env = thread_environment(threads)
     pending, running, codes = list(runs), {}, {}
     while pending or running:
         while pending and len(running) < parallel:

@@ -6,6 +6,8 @@ trained per env step collected stay at ``replay_ratio``. Every ``eval_every`` en
 held-out set (:func:`mad.models.reconstruction.score_world_model`, collected once with another seed); every
 ``checkpoint_minutes`` and at the end the model, optimiser, counters, RNG state and the replay are written
 atomically, so a killed run resumes where its last checkpoint left it (the envs start fresh episodes then).
+Under ``torchrun`` each rank collects with its share of ``env.n_envs`` into its own replay and trains on its share
+of ``batch_size`` (:mod:`mad.utils.distributed`); rank 0 evaluates, logs and writes the checkpoint.
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ from tqdm import tqdm
 from mad.algos.action_response import action_response
 from mad.algos.collect import Collector
 from mad.algos.replay import Replay, ReplayConfig
-from mad.algos.run import CHECKPOINT, REPLAY, RunClock, prepare_run_dir, progress_postfix
+from mad.algos.run import CHECKPOINT, RunClock, prepare_run_dir, progress_postfix, rank_state, replay_path
 from mad.config import ConfigError, check_choice, check_range, to_dict
 from mad.envs.curriculum import CurriculumConfig
 from mad.envs.navigation import PROPRIOCEPTION_DIM, NavigationConfig, NavigationEnv
@@ -33,6 +35,7 @@ from mad.models.rssm import State
 from mad.models.world_model import Spaces, WorldModel, WorldModelConfig
 from mad.sim.fusion import REFERENCE_MAPS
 from mad.utils.checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
+from mad.utils.distributed import broadcast_modules, init_world, optimizer_step
 from mad.utils.metrics import MetricLogger
 
 
@@ -204,8 +207,7 @@ def world_model_step(
         )
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
-    metrics["grad_norm"] = torch.nn.utils.clip_grad_norm_(model.parameters(), model.cfg.grad_clip)
-    optimizer.step()
+    metrics["grad_norm"] = optimizer_step(optimizer, model.parameters(), model.cfg.grad_clip)
     return metrics, posterior.detach()
 
 
@@ -214,26 +216,31 @@ class WorldModelTrainer:
 
     def __init__(self, cfg: WorldModelTrainConfig, run_dir: str | Path, resume: bool = False):
         self.cfg, self.run_dir = cfg, Path(run_dir)
-        checkpoint_path = prepare_run_dir(run_dir, cfg, resume)
-        torch.manual_seed(cfg.seed)
-        self.env = NavigationEnv(cfg.env)
+        self.world = world = init_world(cfg.env.device)
+        checkpoint_path = prepare_run_dir(run_dir, cfg, resume, world)
+        self.batch_size = world.share("batch_size", cfg.batch_size)  # this rank's rows of each update
+        torch.manual_seed(cfg.seed)  # the same networks on every rank
+        self.env = NavigationEnv(world.local_env(cfg.env))
         self.spaces = env_spaces(self.env.cfg)
         self.model = WorldModel(cfg.model, self.spaces).to(self.env.device)
         if cfg.init_from and not resume:
             initialise_world_model(self.model, cfg.init_from, self.spaces, self.env.device)
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=cfg.model.lr, eps=cfg.model.eps)
         self.build_agent()
-        self.replay = build_replay(cfg.replay.capacity, self.env, self.spaces)
-        self.generator = torch.Generator().manual_seed(cfg.seed + 7)
-        self.env_steps = 0
+        broadcast_modules(*self.modules().values())
+        if world.rank:  # the other ranks sample their own noise (rank 0 keeps the single-process stream)
+            torch.manual_seed(world.seed(cfg.seed))
+        self.replay = build_replay(cfg.replay.capacity // world.size, self.env, self.spaces)
+        self.generator = torch.Generator().manual_seed(world.seed(cfg.seed + 7))
+        self.env_steps = 0  # all ranks'
         self.updates = 0
         self.train_seconds = 0.0  # wall time spent in train() over this run and the runs it resumed
         if resume:
             self._load(checkpoint_path)
-        policy_seed = cfg.seed + 1 + self.updates  # a resumed run does not replay the same noise
+        policy_seed = world.seed(cfg.seed + 1 + self.updates)  # a resumed run does not replay the same noise
         self.collector = Collector(self.env, self.replay, self.behaviour_policy(policy_seed))
-        self.eval_batch = evaluation_set(cfg)
-        self.logger = MetricLogger(self.run_dir, tensorboard=cfg.tensorboard)
+        self.eval_batch = evaluation_set(cfg) if world.main else None
+        self.logger = MetricLogger(self.run_dir, tensorboard=cfg.tensorboard, enabled=world.main)
 
     def parameter_counts(self) -> dict[str, int]:
         return self.model.parameter_counts()
@@ -241,11 +248,23 @@ class WorldModelTrainer:
     def build_agent(self) -> None:
         """Hook for trainers that learn a policy beside the model (runs before a checkpoint is resumed)."""
 
+    def modules(self) -> dict[str, torch.nn.Module]:
+        """The trained modules by checkpoint entry (their parameters start equal on every rank)."""
+        return {"model": self.model}
+
     def behaviour_policy(self, seed: int) -> Policy:
         """The policy that collects the training data (a scripted one here; agents override this)."""
         return make_policy(self.cfg.behaviour, self.env, seed=seed)
 
     # ------------------------------------------------------------------------------------------ checkpoints
+    def local_state(self) -> dict:
+        """What differs between the ranks of a distributed run: the RNG streams and the env's curriculum."""
+        return {
+            "rng": rng_state(),
+            "generator": self.generator.get_state(),
+            "curriculum": self.env.curriculum.state_dict(),
+        }
+
     def payload(self) -> dict:
         return {
             "kind": self.kind,
@@ -256,15 +275,19 @@ class WorldModelTrainer:
             "env_steps": self.env_steps,
             "updates": self.updates,
             "train_seconds": self.train_seconds,
-            "rng": rng_state(),
-            "generator": self.generator.get_state(),
-            "curriculum": self.env.curriculum.state_dict(),
+            "world_size": self.world.size,
+            **self.local_state(),
         }
 
-    def save(self) -> Path:
+    def save(self) -> Path | None:
+        """Every rank writes its replay, rank 0 the checkpoint (with every rank's :meth:`local_state`)."""
         if self.cfg.save_replay:
-            save_checkpoint(self.run_dir / REPLAY, {"kind": "replay", "replay": self.replay.state_dict()})
-        return save_checkpoint(self.run_dir / CHECKPOINT, self.payload())
+            state = {"kind": "replay", "replay": self.replay.state_dict()}
+            save_checkpoint(replay_path(self.run_dir, self.world), state)
+        ranks = self.world.gather(self.local_state())
+        if not self.world.main:
+            return None
+        return save_checkpoint(self.run_dir / CHECKPOINT, {**self.payload(), "ranks": ranks[1:]})
 
     def _load(self, path: Path) -> None:
         payload = load_checkpoint(path, self.env.device, resumable=True)
@@ -272,13 +295,14 @@ class WorldModelTrainer:
         self.optimizer.load_state_dict(payload["optimizer"])
         self.env_steps, self.updates = int(payload["env_steps"]), int(payload["updates"])
         self.train_seconds = float(payload["train_seconds"])
-        set_rng_state(payload["rng"])
-        if "curriculum" in payload:  # (runs saved before the curriculum existed have none)
-            self.env.load_curriculum(payload["curriculum"])
-        self.generator.set_state(payload["generator"])
-        replay_path = self.run_dir / REPLAY
-        if replay_path.is_file():
-            self.replay.load_state_dict(load_checkpoint(replay_path, self.env.device)["replay"])
+        state = rank_state(payload, self.world, path)
+        set_rng_state(state["rng"])
+        if "curriculum" in state:  # (runs saved before the curriculum existed have none)
+            self.env.load_curriculum(state["curriculum"])
+        self.generator.set_state(state["generator"])
+        replay = replay_path(self.run_dir, self.world)
+        if replay.is_file():
+            self.replay.load_state_dict(load_checkpoint(replay, self.env.device)["replay"])
 
     # --------------------------------------------------------------------------------------------- training
     def update(self) -> dict[str, torch.Tensor]:
@@ -287,7 +311,7 @@ class WorldModelTrainer:
     def model_update(self) -> tuple[dict[str, torch.Tensor], State, dict[str, torch.Tensor]]:
         """One world-model step on a fresh replay batch: (metrics, the batch's posteriors [B, T], the batch)."""
         cfg = self.cfg
-        batch = self.replay.sample(cfg.batch_size, cfg.sequence_length, self.generator, cfg.replay.terminal_fraction)
+        batch = self.replay.sample(self.batch_size, cfg.sequence_length, self.generator, cfg.replay.terminal_fraction)
         metrics, posterior = world_model_step(self.model, self.optimizer, batch, f"update {self.updates}", self.run_dir)
         self.updates += 1
         return metrics, posterior, batch
@@ -316,7 +340,8 @@ class WorldModelTrainer:
     def train(self, progress: bool | None = None) -> dict[str, float]:
         """Run until ``env_steps`` (or the time limit); returns the last evaluation."""
         cfg = self.cfg
-        bar = tqdm(total=cfg.env_steps, initial=self.env_steps, unit="step", disable=progress is False)
+        main = self.world.main
+        bar = tqdm(total=cfg.env_steps, initial=self.env_steps, unit="step", disable=progress is False or not main)
         clock = RunClock(
             cfg.time_limit_minutes, cfg.checkpoint_minutes, self.env_steps, self.updates, self.train_seconds
         )
@@ -325,10 +350,10 @@ class WorldModelTrainer:
         evaluation: dict[str, float] = {}
         try:
             with clock.stop_on_signal():
-                while self.env_steps < cfg.env_steps and clock.running():
+                while self.env_steps < cfg.env_steps and self.world.agree(clock.running()):
                     self.collector.step()
-                    self.env_steps += self.env.n_envs
-                    bar.update(self.env.n_envs)
+                    self.env_steps += cfg.env.n_envs  # (all ranks)
+                    bar.update(cfg.env.n_envs)
                     for _ in range(max(0, self.updates_due())):
                         pending.append(self.update())
                         if self.updates % cfg.log_every == 0:
@@ -339,23 +364,25 @@ class WorldModelTrainer:
                             bar.set_postfix(progress_postfix(logged, self.updates))
                             pending = []
                     if self.env_steps - last_eval_at >= cfg.eval_every and self.updates:
-                        evaluation = self.logger.log(self.env_steps, self.evaluate())
                         last_eval_at = self.env_steps
-                        bar.write(_summary(self.env_steps, evaluation))
-                    validation = self.validate(final=False)
+                        if main:
+                            evaluation = self.logger.log(self.env_steps, self.evaluate())
+                            bar.write(_summary(self.env_steps, evaluation))
+                    validation = self.validate(final=False) if main else {}
                     if validation:
                         self.logger.log(self.env_steps, validation)
-                    if clock.checkpoint_due():
+                    if self.world.agree(clock.checkpoint_due()):
                         self.train_seconds = clock.train_seconds()
                         self.save()
-                if not clock.stop_requested:  # (a requested stop only checkpoints)
+                stopped = self.world.agree(clock.stop_requested)
+                if not stopped and main:  # (a requested stop only checkpoints)
                     evaluation = self.logger.log(self.env_steps, self.evaluate())
                     validation = self.validate(final=True)
                     if validation:
                         self.logger.log(self.env_steps, validation)
                 self.train_seconds = clock.train_seconds()
                 self.save()
-                if clock.stop_requested:
+                if stopped and main:
                     bar.write(f"stopped on request at {self.env_steps} env steps; resume with --resume", sys.stderr)
         finally:
             bar.close()

@@ -268,6 +268,8 @@ class NavigationEnv:
 
     def __init__(self, cfg: NavigationConfig) -> None:
         self.cfg = cfg
+        if cfg.device.startswith("cuda") and not torch.cuda.is_available():
+            raise ConfigError(f"env.device={cfg.device!r}: no CUDA device is available here (use env.device=cpu)")
         self.device = torch.device(cfg.device)
         self.n_envs = cfg.n_envs
         self.dt = cfg.dynamics.dt

@@ -12,18 +12,22 @@ import torch
 class MetricLogger:
     """``log(step, {name: value})`` appends ``{"step": step, name: value, ...}`` to ``run_dir/metrics.jsonl``
     (flushed per record, so a killed run keeps everything logged so far) and writes TensorBoard scalars.
-    ``close()`` ends a training call; a later ``log`` opens the files again and appends (training continued)."""
+    ``close()`` ends a training call; a later ``log`` opens the files again and appends (training continued).
+    A logger that is not ``enabled`` (the ranks other than 0 of a distributed run) only returns the records."""
 
-    def __init__(self, run_dir: str | Path, tensorboard: bool = True):
+    def __init__(self, run_dir: str | Path, tensorboard: bool = True, enabled: bool = True):
         self.run_dir = Path(run_dir)
-        self.run_dir.mkdir(parents=True, exist_ok=True)
         self.path = self.run_dir / "metrics.jsonl"
         self.tensorboard = tensorboard
+        self.enabled = enabled
         self._file = None
         self._writer = None
         self._open()
 
     def _open(self) -> None:
+        if not self.enabled:
+            return
+        self.run_dir.mkdir(parents=True, exist_ok=True)
         self._file = self.path.open("a")
         if self.tensorboard:
             from torch.utils.tensorboard import SummaryWriter
@@ -34,6 +38,8 @@ class MetricLogger:
         if self._file is None:
             self._open()
         record = {name: _scalar(value) for name, value in metrics.items()}
+        if not self.enabled:
+            return record
         self._file.write(json.dumps({"step": int(step), **record}) + "\n")
         self._file.flush()
         if self._writer is not None:

@@ -15,7 +15,7 @@ from mad.cli import main
 from mad.config import ConfigError, load_config
 from mad.envs.evaluation import evaluate_policy
 from mad.envs.navigation import REWARD_TERMS
-from mad.utils.checkpoint import load_checkpoint
+from mad.utils.checkpoint import load_checkpoint, save_checkpoint
 
 
 def _config(*overrides):
@@ -128,6 +128,12 @@ def test_cli_train_ppo(tmp_path, capsys):
     capsys.readouterr()
     assert main([*args, "--obstacles", "-1"]) == 2
     assert "scene.n_obstacles=-1" in capsys.readouterr().err
+    # a run trained on a GPU evaluates on the CPU (the default --device), whatever its config says
+    payload = load_checkpoint(f"{run}/checkpoint.pt")
+    payload["config"]["env"]["device"] = "cuda"
+    save_checkpoint(tmp_path / "gpu-run.pt", payload)
+    assert main(["eval", str(tmp_path / "gpu-run.pt"), "--episodes", "2", "--out", str(out)]) == 0
+    assert json.loads(out.read_text())["episodes"] == 2
     # mad bench forest on the checkpoint: one cell, its JSON and the figures
     bench = ["bench", "forest", f"{run}/checkpoint.pt", "--out", str(tmp_path / "bench"), "--sparsity", "30"]
     assert main([*bench, "--speed", "5", "--scenes", "2"]) == 0

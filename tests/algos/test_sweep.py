@@ -10,7 +10,7 @@ import time
 import pytest
 
 from mad.algos.run import CHECKPOINT
-from mad.algos.sweep import SeedRun, parse_seeds, run_sweep, seed_runs
+from mad.algos.sweep import SeedRun, parse_seeds, run_sweep, seed_runs, submit_sweep
 from mad.cli import main
 
 
@@ -68,3 +68,16 @@ def test_cli_sweep_trains_two_seeds_and_resumes(tmp_path, capsys):
     capsys.readouterr()
     assert main(["train", "--algo", "shac", "--run-dir", run, "--resume"]) == 2
     assert "trains ppo" in capsys.readouterr().err
+
+
+def test_submitit_launcher_runs_each_seed_as_a_job(tmp_path):
+    """The Slurm path through submitit's local executor (the same submission, jobs as local processes)."""
+    pytest.importorskip("submitit")
+    runs = seed_runs("ppo", "tiny", [0, 1], tmp_path, "ppo-tiny", ["env_steps=128"])
+    jobs = submit_sweep(runs, tmp_path / "slurm", threads=1, parameters={"timeout_min": 5}, cluster="local")
+    assert len(jobs) == 2 and len(set(jobs)) == 2
+    deadline = time.time() + 300
+    while not all((run.run_dir / CHECKPOINT).is_file() for run in runs) and time.time() < deadline:
+        time.sleep(1.0)
+    for run in runs:
+        assert (run.run_dir / CHECKPOINT).is_file(), list((tmp_path / "slurm").glob("*"))

@@ -675,3 +675,9 @@ def test_progress_term_sums_to_the_distance_covered_toward_the_target():
                                     RewardConfig(progress=0.5))  # fmt: skip
     plain, _ = navigation_reward(state, hover, hover, no, no, scene, torch.tensor([5.0], dtype=F64), RewardConfig())
     assert (weighted - plain).item() == pytest.approx(0.5 * terms["progress"].item())
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="the error is for machines without CUDA")
+def test_asking_for_cuda_without_a_gpu_names_the_field():
+    with pytest.raises(ConfigError, match=r"env.device='cuda': no CUDA device is available"):
+        NavigationEnv(NavigationConfig(n_envs=2, device="cuda"))

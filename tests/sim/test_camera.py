@@ -83,7 +83,7 @@ SCENES = [
 
 
 @pytest.mark.parametrize("scene_cfg", SCENES)
-def test_render_matches_sphere_tracing(scene_cfg):
+def test_render_matches_sphere_tracing(scene_cfg, device):
     g = torch.Generator().manual_seed(0)
     n = 4
     scene = generate_scene(scene_cfg, n, g, CPU)
@@ -95,7 +95,10 @@ def test_render_matches_sphere_tracing(scene_cfg):
         rotation = euler_to_matrix(
             torch.zeros(n), 0.2 * (torch.rand(n, generator=g) - 0.5), 0.6 * (torch.rand(n, generator=g) - 0.5)
         )
-    depth = camera.render(scene, origin, rotation)
+    on_device = Camera(camera.cfg, device)
+    depth = on_device.render(tensors.to(scene, device), origin.to(device), rotation.to(device))
+    assert depth.device.type == device.type
+    depth = depth.cpu()
     assert depth.shape == (n, 9, 16) and depth.dtype == torch.float32
     assert (depth >= 0).all() and (depth <= camera.cfg.max_range).all()
 
@@ -114,7 +117,7 @@ def test_render_matches_sphere_tracing(scene_cfg):
 
 
 @pytest.mark.parametrize("scene_cfg", SCENES)
-def test_culling_does_not_change_depth(scene_cfg):
+def test_culling_does_not_change_depth(scene_cfg, device):
     g = torch.Generator().manual_seed(1)
     n = 8
     scene = generate_scene(scene_cfg, n, g, CPU)
@@ -124,8 +127,9 @@ def test_culling_does_not_change_depth(scene_cfg):
         _free_poses(scene, g, near=(0.05, 0.4), jitter=(2.0, 1.0, 1.0)),  # very close: obstacles span the edges
         _free_poses(scene, g, near=(0.3, 6.0), jitter=(2 * math.pi, 1.6, 0.6)),  # any direction
     ]
+    on_device, scene_on_device = Camera(camera.cfg, device), tensors.to(scene, device)
     for origin, rotation in poses:
-        depth = camera.render(scene, origin, rotation)
+        depth = on_device.render(scene_on_device, origin.to(device), rotation.to(device)).cpu()
         reference = unculled_depth(camera, scene, origin, rotation)
         # The renderer rebuilds each ray from its pixel index (a different float32 rounding of the direction);
         # at grazing incidence the sqrt of a near-zero discriminant magnifies that to ~1e-3 m. A culled obstacle

@@ -131,7 +131,7 @@ def _inside_margin(scene: Scene, points: torch.Tensor) -> torch.Tensor:
 
 
 @pytest.mark.parametrize("kind", ["cluttered", "forest", "corridor"])
-def test_occupancy_matches_brute_force(kind):
+def test_occupancy_matches_brute_force(kind, device):
     g = torch.Generator().manual_seed({"cluttered": 1, "forest": 2, "corridor": 3}[kind])
     n = 4
     scene = generate_scene(SceneConfig(kind=kind), n, g, CPU)
@@ -141,7 +141,8 @@ def test_occupancy_matches_brute_force(kind):
     position[:2, 2] = 1.0 + 2.0 * torch.rand(2, generator=g)
     yaw = (2 * torch.rand(n, generator=g) - 1) * math.pi
     rotation = yaw_rotation(_heading(yaw))
-    got = occupancy(grid, scene, position, rotation)
+    on_device = Grid(GridConfig(), device)
+    got = occupancy(on_device, tensors.to(scene, device), position.to(device), rotation.to(device)).cpu()
     centres = voxel_centres(grid.cfg)
     world = position.double()[:, None] + torch.einsum("nij,vj->nvi", rotation.double(), centres)
     margin = _inside_margin(scene, world)
@@ -248,7 +249,9 @@ OFFSET_GRID = GridConfig(x_range=(0.8, 4.8), y_range=(-2.0, 2.4), z_range=(-1.2,
     ids=["cluttered", "forest", "corridor", "camera-outside"],
 )
 @BACKENDS
-def test_current_visibility_is_exact_per_segment(kind, seed, cfg, backend):
+def test_current_visibility_is_exact_per_segment(kind, seed, cfg, backend, device):
+    if backend == "numba" and device.type != "cpu":
+        pytest.skip("the numba kernels run on the CPU")
     camera = Camera(CameraConfig(height=9, width=16))
     grid = Grid(dataclasses.replace(cfg, backend=backend))
     n = 2
@@ -271,7 +274,9 @@ def test_current_visibility_is_exact_per_segment(kind, seed, cfg, backend):
     )
     assert voxels.shape == (steps + 1, n, 9 * 16)  # [step, env, pixel]
     voxels = voxels.permute(1, 2, 0)
-    visible = current_visibility(grid, depth, camera, origin, camera_rotation, position, local_rotation)
+    on_device = Grid(dataclasses.replace(cfg, backend=backend), device)
+    poses = [t.to(device) for t in (origin, camera_rotation, position, local_rotation)]
+    visible = current_visibility(on_device, depth.to(device), Camera(camera.cfg, device), *poses).cpu()
     start, end, _ = _segments(camera, depth, origin, camera_rotation, position, local_rotation)
     v = grid.n_voxels
     ties = 0
