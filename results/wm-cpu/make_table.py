@@ -20,6 +20,8 @@ MODELS = {  # file prefix -> row label
     "lifted-pw8": "the same from 81 min with `model.occupancy_positive_weight=8`",
     "lifted-190": "the same trained on to 190 min (the control of the next row)",
     "lifted-levels": "the same from 130 min with level weights `model.occupancy_level_weights=[1,1,1,2,3,4,5,6,7,8]`",
+    "lifted-250": "the 190-min run trained on to 250 min (the control of the next row)",
+    "lifted-seq128": "the same from 190 min on 128-step windows (`sequence_length=128 batch_size=6`)",
     "lifted-1000": "task-agnostic, lifted encoder, at 1,000 updates",
     "lifted32-1000": "the same with 32 x 32 latents (`model.groups=32 model.classes=32`), at 1,000 updates",
     "target-final": "target velocity, CNN encoder (`pretrained/mad-wm-cpu-target.pt`)",
