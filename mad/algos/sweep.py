@@ -20,6 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from mad.algos.run import CHECKPOINT
+from mad.config import ConfigError
 
 SEEDS = re.compile(r"^\d+(-\d+)?(,\d+(-\d+)?)*$")
 
@@ -80,7 +81,7 @@ def submit_sweep(
     try:
         import submitit
     except ImportError as error:
-        raise RuntimeError("--launcher slurm needs submitit: pip install 'mad[slurm]'") from error
+        raise ConfigError("--launcher slurm needs submitit: pip install 'mad[slurm]'") from error
     executor = submitit.AutoExecutor(folder=folder, cluster=cluster)
     executor.update_parameters(**parameters)
     env = thread_environment(threads)
