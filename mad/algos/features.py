@@ -76,9 +76,9 @@ class MADFeatures:
         self.cfg, self.env, self.run_dir = cfg, env, run_dir
         spaces = env_spaces(env.cfg)
         self.trainable = not cfg.checkpoint
-        self.batch_size = world.share("mad.batch_size", cfg.batch_size)  # this rank's rows of each update
         self.world_size = world.size
         if self.trainable:
+            self.batch_size = world.share("mad.batch_size", cfg.batch_size)  # this rank's rows of each update
             self.model = WorldModel(cfg.model, spaces).to(env.device)
             if cfg.init_from:  # (a resumed run then loads its own weights over these)
                 initialise_world_model(self.model, cfg.init_from, spaces, env.device, "mad.init_from")

@@ -14,11 +14,11 @@ from torch import Tensor, nn
 from mad.algos.collect import hover_action
 from mad.algos.features import FeatureActor, MADFeatures, MADFeaturesConfig
 from mad.algos.ppo_trainer import PPOTrainConfig, PPOTrainer
-from mad.algos.run import replay_path
+from mad.algos.run import load_replay, save_replay
 from mad.algos.shac_trainer import SHACTrainConfig, SHACTrainer
 from mad.config import ConfigError
 from mad.envs.navigation import NavigationConfig
-from mad.utils.checkpoint import load_checkpoint, save_checkpoint
+from mad.utils.checkpoint import load_checkpoint
 
 
 def _check_mad(cfg) -> None:
@@ -96,17 +96,15 @@ class MADPerception:
 
     def save(self) -> Path | None:
         if self.mad.trainable:
-            state = {"kind": "replay", "replay": self.mad.replay.state_dict()}
-            save_checkpoint(replay_path(self.run_dir, self.world), state)
+            save_replay(self.run_dir, self.world, self.mad.replay)
         return super().save()
 
     def _load(self, path: Path) -> None:
         payload = load_checkpoint(path, self.env.device)
         self.mad.load_state_dict(payload["mad"])  # (before the local state: it may hold an older run's generator)
         super()._load(path)
-        replay = replay_path(self.run_dir, self.world)
-        if self.mad.trainable and replay.is_file():
-            self.mad.replay.load_state_dict(load_checkpoint(replay, self.env.device)["replay"])
+        if self.mad.trainable:
+            load_replay(self.run_dir, self.world, self.mad.replay, self.env.device)
 
 
 class MADPPOTrainer(MADPerception, PPOTrainer):

@@ -17,10 +17,17 @@ import torch
 from torch import Tensor, nn
 from tqdm import tqdm
 
-from mad.algos.run import CHECKPOINT, EpisodeStats, RunClock, prepare_run_dir, progress_postfix, rank_state
+from mad.algos.run import (
+    EpisodeStats,
+    RunClock,
+    prepare_run_dir,
+    progress_postfix,
+    rank_state,
+    save_run_checkpoint,
+)
 from mad.config import check_range, to_dict
 from mad.envs.navigation import NavigationConfig, NavigationEnv
-from mad.utils.checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
+from mad.utils.checkpoint import load_checkpoint, rng_state, set_rng_state
 from mad.utils.distributed import broadcast_modules, init_world
 from mad.utils.metrics import MetricLogger
 
@@ -67,8 +74,7 @@ class OnPolicyTrainer:
         self.env = NavigationEnv(self.world.local_env(cfg.env))
         self.build()
         broadcast_modules(*self.modules().values())
-        if self.world.rank:  # the other ranks sample their own noise (rank 0 keeps the single-process stream)
-            torch.manual_seed(self.world.seed(cfg.seed))
+        self.world.diverge_rng(cfg.seed)  # (the ranks sample their own noise)
         self.env_steps, self.updates, self.train_seconds = 0, 0, 0.0
         if resume:
             self._load(checkpoint_path)
@@ -133,10 +139,7 @@ class OnPolicyTrainer:
 
     def save(self) -> Path | None:
         """Write the checkpoint (rank 0, with every rank's :meth:`local_state`); every rank calls this."""
-        ranks = self.world.gather(self.local_state())
-        if not self.world.main:
-            return None
-        return save_checkpoint(self.run_dir / CHECKPOINT, {**self.payload(), "ranks": ranks[1:]})
+        return save_run_checkpoint(self.run_dir, self.world, self.payload, self.local_state())
 
     def _load(self, path: Path) -> None:
         payload = load_checkpoint(path, self.env.device, resumable=True)

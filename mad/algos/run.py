@@ -7,6 +7,7 @@ import math
 import signal
 import threading
 import time
+from collections.abc import Callable
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -14,6 +15,7 @@ import torch
 from torch import Tensor
 
 from mad.config import ConfigError, save_config
+from mad.utils.checkpoint import load_checkpoint, save_checkpoint
 from mad.utils.distributed import SINGLE, World
 
 CHECKPOINT = "checkpoint.pt"
@@ -53,6 +55,27 @@ def prepare_run_dir(run_dir: str | Path, cfg, resume: bool, world: World = SINGL
 def replay_path(run_dir: Path, world: World) -> Path:
     """Where this rank's replay is saved: ``replay.pt`` (rank 0), ``replay-rank<r>.pt`` (the others)."""
     return run_dir / (REPLAY if world.main else f"replay-rank{world.rank}.pt")
+
+
+def save_run_checkpoint(run_dir: Path, world: World, payload: Callable[[], dict], local_state: dict) -> Path | None:
+    """Write a run's checkpoint on rank 0 with every rank's ``local_state`` gathered into ``ranks`` (rank 0's is
+    in ``payload()`` already); every rank calls this. Returns the checkpoint path (None on the other ranks)."""
+    ranks = world.gather(local_state)
+    if not world.main:
+        return None
+    return save_checkpoint(run_dir / CHECKPOINT, {**payload(), "ranks": ranks[1:]})
+
+
+def save_replay(run_dir: Path, world: World, replay) -> None:
+    """Write this rank's replay beside the checkpoint (:func:`replay_path`)."""
+    save_checkpoint(replay_path(run_dir, world), {"kind": "replay", "replay": replay.state_dict()})
+
+
+def load_replay(run_dir: Path, world: World, replay, device: torch.device) -> None:
+    """Fill ``replay`` from this rank's saved replay, if the run wrote one."""
+    path = replay_path(run_dir, world)
+    if path.is_file():
+        replay.load_state_dict(load_checkpoint(path, device)["replay"])
 
 
 def rank_state(payload: dict, world: World, path: Path) -> dict:

@@ -25,7 +25,15 @@ from tqdm import tqdm
 from mad.algos.action_response import action_response
 from mad.algos.collect import Collector
 from mad.algos.replay import Replay, ReplayConfig
-from mad.algos.run import CHECKPOINT, RunClock, prepare_run_dir, progress_postfix, rank_state, replay_path
+from mad.algos.run import (
+    RunClock,
+    load_replay,
+    prepare_run_dir,
+    progress_postfix,
+    rank_state,
+    save_replay,
+    save_run_checkpoint,
+)
 from mad.config import ConfigError, check_choice, check_range, to_dict
 from mad.envs.curriculum import CurriculumConfig
 from mad.envs.navigation import PROPRIOCEPTION_DIM, NavigationConfig, NavigationEnv
@@ -34,7 +42,7 @@ from mad.models.reconstruction import score_world_model
 from mad.models.rssm import State
 from mad.models.world_model import Spaces, WorldModel, WorldModelConfig
 from mad.sim.fusion import REFERENCE_MAPS
-from mad.utils.checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
+from mad.utils.checkpoint import load_checkpoint, rng_state, set_rng_state
 from mad.utils.distributed import broadcast_modules, init_world, optimizer_step
 from mad.utils.metrics import MetricLogger
 
@@ -228,8 +236,7 @@ class WorldModelTrainer:
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=cfg.model.lr, eps=cfg.model.eps)
         self.build_agent()
         broadcast_modules(*self.modules().values())
-        if world.rank:  # the other ranks sample their own noise (rank 0 keeps the single-process stream)
-            torch.manual_seed(world.seed(cfg.seed))
+        world.diverge_rng(cfg.seed)  # (the ranks sample their own noise)
         self.replay = build_replay(cfg.replay.capacity // world.size, self.env, self.spaces)
         self.generator = torch.Generator().manual_seed(world.seed(cfg.seed + 7))
         self.env_steps = 0  # all ranks'
@@ -265,6 +272,12 @@ class WorldModelTrainer:
             "curriculum": self.env.curriculum.state_dict(),
         }
 
+    def load_local_state(self, state: dict) -> None:
+        set_rng_state(state["rng"])
+        if "curriculum" in state:  # (runs saved before the curriculum existed have none)
+            self.env.load_curriculum(state["curriculum"])
+        self.generator.set_state(state["generator"])
+
     def payload(self) -> dict:
         return {
             "kind": self.kind,
@@ -282,12 +295,8 @@ class WorldModelTrainer:
     def save(self) -> Path | None:
         """Every rank writes its replay, rank 0 the checkpoint (with every rank's :meth:`local_state`)."""
         if self.cfg.save_replay:
-            state = {"kind": "replay", "replay": self.replay.state_dict()}
-            save_checkpoint(replay_path(self.run_dir, self.world), state)
-        ranks = self.world.gather(self.local_state())
-        if not self.world.main:
-            return None
-        return save_checkpoint(self.run_dir / CHECKPOINT, {**self.payload(), "ranks": ranks[1:]})
+            save_replay(self.run_dir, self.world, self.replay)
+        return save_run_checkpoint(self.run_dir, self.world, self.payload, self.local_state())
 
     def _load(self, path: Path) -> None:
         payload = load_checkpoint(path, self.env.device, resumable=True)
@@ -295,14 +304,8 @@ class WorldModelTrainer:
         self.optimizer.load_state_dict(payload["optimizer"])
         self.env_steps, self.updates = int(payload["env_steps"]), int(payload["updates"])
         self.train_seconds = float(payload["train_seconds"])
-        state = rank_state(payload, self.world, path)
-        set_rng_state(state["rng"])
-        if "curriculum" in state:  # (runs saved before the curriculum existed have none)
-            self.env.load_curriculum(state["curriculum"])
-        self.generator.set_state(state["generator"])
-        replay = replay_path(self.run_dir, self.world)
-        if replay.is_file():
-            self.replay.load_state_dict(load_checkpoint(replay, self.env.device)["replay"])
+        self.load_local_state(rank_state(payload, self.world, path))
+        load_replay(self.run_dir, self.world, self.replay, self.env.device)
 
     # --------------------------------------------------------------------------------------------- training
     def update(self) -> dict[str, torch.Tensor]:

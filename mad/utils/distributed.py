@@ -53,6 +53,12 @@ class World:
         """This rank's seed for a stream seeded ``base`` on one process (rank 0 keeps ``base``)."""
         return base + self.rank * SEED_STRIDE
 
+    def diverge_rng(self, seed: int) -> None:
+        """Reseed the global torch RNG of every rank but 0 with its own seed (call after the networks are built
+        alike; rank 0 keeps the single-process stream, so a 1-rank launch is the plain run)."""
+        if self.rank:
+            torch.manual_seed(self.seed(seed))
+
     def device(self, device: str) -> str:
         """This rank's device for the configured ``device`` (``cuda`` -> ``cuda:LOCAL_RANK`` on several ranks)."""
         if self.parallel and device == "cuda":
