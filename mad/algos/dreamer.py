@@ -31,6 +31,7 @@ from torch.distributions import Independent, Normal
 from mad.config import ConfigError, check_choice, check_range
 from mad.models.distributions import TwoHot
 from mad.models.networks import MLP
+from mad.models.precision import PRECISIONS, autocast
 from mad.models.rssm import State, stack
 from mad.models.world_model import WorldModel
 from mad.utils.distributed import all_concat, optimizer_step
@@ -63,7 +64,7 @@ class ActorCriticConfig:
     actor_gradient: str = "reinforce"  # "reinforce" (DreamerV3, the paper) or "dynamics" (backprop through the model)
     grad_clip: float = 100.0
     eps: float = 1e-5
-    precision: str = "float32"  # "bfloat16": the networks' passes under autocast (states, returns, losses in float32)
+    precision: str = "float32"  # the passes: float32, bfloat16 (autocast) or auto; states, returns, losses in float32
 
     def __post_init__(self) -> None:
         check_range("agent.units", self.units, 1, 1 << 16)
@@ -88,7 +89,7 @@ class ActorCriticConfig:
         check_range("agent.eps", self.eps, 0.0, 1.0)
         check_choice("agent.actor_gradient", self.actor_gradient, ACTOR_GRADIENTS)
         check_choice("agent.starts_from", self.starts_from, START_SOURCES)
-        check_choice("agent.precision", self.precision, ("float32", "bfloat16"))
+        check_choice("agent.precision", self.precision, PRECISIONS)
 
 
 def lambda_returns(reward: Tensor, continuation: Tensor, value: Tensor, gamma: float, lam: float) -> Tensor:
@@ -243,8 +244,8 @@ class ActorCritic(nn.Module):
         return stack(states), torch.stack(actions, 1)
 
     def _autocast(self, like: Tensor):
-        """bfloat16 autocast on ``like``'s device when ``agent.precision`` asks for it (else a no-op)."""
-        return torch.autocast(like.device.type, torch.bfloat16, enabled=self.cfg.precision == "bfloat16")
+        """The autocast region of ``agent.precision`` on ``like``'s device (:mod:`mad.models.precision`)."""
+        return autocast(self.cfg.precision, like.device.type)
 
     def update(self, model: WorldModel, start: State) -> dict[str, Tensor]:
         """One actor and one critic step on rollouts imagined from ``start`` [B]; the world model is not trained

@@ -49,6 +49,7 @@ from mad.models.networks import (
     DepthEncoder,
     LiftedDepthEncoder,
 )
+from mad.models.precision import PRECISIONS, autocast
 from mad.models.rssm import RSSM, State, index
 from mad.sim.camera import Camera, CameraConfig
 from mad.sim.frames import DEG, euler_to_matrix
@@ -82,7 +83,7 @@ class WorldModelConfig:
     embed: int = 256  # depth feature size
     sensory_embed: int = 64
     encoder: str = "cnn"  # depth encoder: "cnn" on the image (DreamerV3), or "lifted" into the grid first
-    precision: str = "float32"  # "bfloat16": the loss's forward passes under autocast (DreamerV3's compute dtype)
+    precision: str = "float32"  # the loss's forward passes: float32, bfloat16 (autocast) or auto (mad.models.precision)
     unimix: float = 0.01
     reward_bins: int = 255
     kl_dynamics: float = 0.5
@@ -106,7 +107,7 @@ class WorldModelConfig:
         check_choice("model.depth_decoder", self.depth_decoder, ("off", "detached"))
         check_choice("model.grid_head", self.grid_head, ("dense", "conv"))
         check_choice("model.encoder", self.encoder, ("cnn", "lifted"))
-        check_choice("model.precision", self.precision, ("float32", "bfloat16"))
+        check_choice("model.precision", self.precision, PRECISIONS)
         for name in (
             "deter", "groups", "classes", "units", "grid_units", "grid_channels", "cnn_channels", "embed",
             "sensory_embed",
@@ -274,7 +275,7 @@ class WorldModel(nn.Module):
 
         Returns (total loss, every term and KL value averaged over batch and time, posteriors)."""
         cfg = self.cfg
-        with torch.autocast(batch["depth"].device.type, torch.bfloat16, enabled=cfg.precision == "bfloat16"):
+        with autocast(cfg.precision, batch["depth"].device.type):
             posterior, prior = self.observe(batch)
             out = self.heads(posterior.feature)
         posterior, prior = posterior.float(), prior.float()  # the loss terms in float32

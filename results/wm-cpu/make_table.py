@@ -22,6 +22,8 @@ MODELS = {  # file prefix -> row label
     "lifted-levels": "the same from 130 min with level weights `model.occupancy_level_weights=[1,1,1,2,3,4,5,6,7,8]`",
     "lifted-250": "the 190-min run trained on to 250 min (the control of the next row)",
     "lifted-seq128": "the same from 190 min on 128-step windows (`sequence_length=128 batch_size=6`)",
+    "lifted-seq128-280": "the 128-step run trained on to 280 min (the machine was lost there)",
+    "lifted-seq200-280": "the same forked at 250 min onto 200-step windows (`sequence_length=200 batch_size=4`)",
     "lifted-1000": "task-agnostic, lifted encoder, at 1,000 updates",
     "lifted32-1000": "the same with 32 x 32 latents (`model.groups=32 model.classes=32`), at 1,000 updates",
     "target-final": "target velocity, CNN encoder (`pretrained/mad-wm-cpu-target.pt`)",

@@ -10,9 +10,10 @@ model:
   # At x1 the 9-d sensory term (~0.01 nats) is lost beside the maps and imagined rewards ignore the actions.
   sensory_scale: 1000.0
   # Speed (docs/benchmarks.md, bench/train.py): no picture-only depth decoder (-7 % per update), and the forward
-  # passes under bfloat16 autocast with the loss terms in float32 (matrix products on this CPU's AMX units).
+  # passes under bfloat16 autocast where the CPU multiplies bfloat16 natively (AMX: -35 % per update), float32
+  # elsewhere (an AVX2-only CPU emulates it 15x slower), with the loss terms in float32.
   depth_decoder: "off"
-  precision: bfloat16
+  precision: auto
 agent:
   units: 256
   layers: 2
@@ -26,9 +27,9 @@ agent:
   init_std: 0.1
   min_std: 0.05
   # Speed: start the imagination from the world-model batch's posteriors (DreamerV3) instead of filtering 256
-  # fresh replay windows, and run the actor, critic and imagined rollouts under bfloat16 autocast.
+  # fresh replay windows, and run the actor, critic and imagined rollouts under bfloat16 autocast where native.
   starts_from: batch
-  precision: bfloat16
+  precision: auto
 # A prefill that flies about instead of hovering, the world model trained alone on it first, and a quarter of each
 # batch ending in a crash so that the continuation head sees them.
 prefill_behaviour: wander
