@@ -22,7 +22,7 @@ import mad  # noqa: F401  (before torch: sets the OpenMP spin count, see mad/__i
 import torch
 
 # isort: on
-from sim import median_ms, run_cli, run_header, timed_run
+from sim import host_syncs_per_step, median_ms, run_cli, run_header, timed_run
 
 from mad.envs.navigation import NavigationConfig, NavigationEnv
 from mad.sim.frames import body_rotation, yaw_rotation
@@ -56,7 +56,7 @@ def map_parts(env: NavigationEnv, repeats: int) -> dict[str, float]:
     for backend in backends:
         for rule in HISTORIES:
             cfg = dataclasses.replace(grid.cfg, backend=backend, history=rule)
-            history = make_history(Grid(cfg, env.device, compile=grid.compiled), env.n_envs)
+            history = make_history(Grid(cfg, env.device, compile=grid.compiled, sync_free=grid.sync_free), env.n_envs)
             history.reset(torch.arange(env.n_envs, device=env.device))
             history.update(*frames)  # a placed window / a previous map, as in a running episode
             suffix = "" if backend == grid.backend else "_torch_reference"
@@ -79,6 +79,7 @@ def bench(scene: str, n_envs: int, args: argparse.Namespace) -> dict:
         scene=SceneConfig(kind=scene, sparsity=args.sparsity),
         grid_maps=True,
         grid=GridConfig(backend=args.backend, history=args.history, history_cells=args.history_cells),
+        sync_free=args.sync_free,
     )
     env, steps_per_s, phases = throughput(base, args)
     with torch.no_grad():
@@ -97,6 +98,8 @@ def bench(scene: str, n_envs: int, args: argparse.Namespace) -> dict:
         "history": env.grid.cfg.history,
         "history_cells": env.grid.cfg.history_cells,
         "map_ms_per_env": round((parts["ogm_ms"] + parts[f"vgm_{env.grid.cfg.history}_ms"]) / n_envs, 5),
+        "sync_free": env.sync_free,
+        "host_syncs_per_step": host_syncs_per_step(env),
         "env_steps_per_s_without_grids": round(reference, 1),
         "slowdown_vs_without_grids": round(reference / steps_per_s, 2),
         "exact_history_cost_vs_anchors": round(parts["vgm_exact_ms"] / parts["vgm_anchors_ms"], 2),

@@ -5,7 +5,9 @@
 Prints one JSON line per (scene, n_envs): the median env-steps/s over ``--repeats`` timed runs, the per-step time
 of the env's phases (physics = dynamics + reward fused, observation, camera; from a separate profiled run), the
 dynamics and the reward timed on their own, and, as a reference measured in the same run, a brute-force render
-(every pixel against every obstacle, no culling) of the same frames.
+(every pixel against every obstacle, no culling) of the same frames; and the host reads of device values per step
+(``host_syncs_per_step``, :class:`mad.utils.host_sync.HostSyncCounter`: 0 for ``--sync-free true``, the default
+on CUDA).
 The policy flies toward the target (thrust = g e_z + 2 (v_tar - v)), so episodes collide, succeed and reset.
 """
 
@@ -27,6 +29,7 @@ from mad.sim import dynamics
 from mad.sim.frames import body_rotation, local_to_world, yaw_rotation
 from mad.sim.geometry import ground_ray_hit
 from mad.sim.scene import SceneConfig
+from mad.utils.host_sync import HostSyncCounter
 
 
 def steer(env: NavigationEnv, obs: dict[str, torch.Tensor]) -> torch.Tensor:
@@ -123,6 +126,15 @@ def timed_run(env: NavigationEnv, steps: int) -> float:
     return time.perf_counter() - start
 
 
+def host_syncs_per_step(env: NavigationEnv, steps: int = 20) -> float:
+    """Mean count of the operations per env step that read device values on the host (untimed)."""
+    obs = env.obs
+    with HostSyncCounter() as syncs:
+        for _ in range(steps):
+            obs, *_ = env.step(steer(env, obs))
+    return syncs.total / steps
+
+
 def bench(scene: str, n_envs: int, args: argparse.Namespace) -> dict:
     cfg = NavigationConfig(
         n_envs=n_envs,
@@ -130,6 +142,7 @@ def bench(scene: str, n_envs: int, args: argparse.Namespace) -> dict:
         seed=0,
         compile=args.compile,
         scene=SceneConfig(kind=scene, sparsity=args.sparsity),
+        sync_free=args.sync_free,
     )
     env = NavigationEnv(cfg)
     env.reset()
@@ -153,6 +166,8 @@ def bench(scene: str, n_envs: int, args: argparse.Namespace) -> dict:
         **{key: round(value, 3) for key, value in phases.items()},
         "bruteforce_camera_ms": round(brute_ms, 3),
         "camera_speedup_vs_bruteforce": round(brute_ms / phases["camera_ms"], 2),
+        "sync_free": env.sync_free,
+        "host_syncs_per_step": host_syncs_per_step(env),
     }
 
 
@@ -170,9 +185,16 @@ def run_cli(doc: str, bench_one, add_arguments=None) -> None:
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--compile", action="store_true", help="torch.compile the simulator (and grid) kernels")
+    parser.add_argument(
+        "--sync-free",
+        default="auto",
+        choices=["auto", "true", "false"],
+        help="env.sync_free: fixed-shape kernels with no host reads (auto: on for CUDA)",
+    )
     if add_arguments is not None:
         add_arguments(parser)
     args = parser.parse_args()
+    args.sync_free = {"auto": None, "true": True, "false": False}[args.sync_free]
     for scene in args.scene:
         for n_envs in args.n_envs:
             print(json.dumps(bench_one(scene, n_envs, args)), flush=True)

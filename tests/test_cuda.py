@@ -13,6 +13,7 @@ from latents import deterministic_latents  # tests/ is on sys.path
 
 from mad.envs.navigation import NavigationConfig, NavigationEnv
 from mad.models.world_model import Spaces, WorldModel, WorldModelConfig
+from mad.sim import tensors
 from mad.sim.scene import SceneConfig
 
 
@@ -24,7 +25,11 @@ def gpu(device) -> torch.device:
 
 
 def _rollout(cfg: NavigationConfig, actions: torch.Tensor) -> dict[str, torch.Tensor]:
+    """A rollout of ``actions`` [steps, n, 3]; every episode (the first ones and those after resets) drawn on the
+    CPU from ``cfg.seed``: random streams are per device, so a GPU env of the same seed would fly other scenes."""
     env = NavigationEnv(cfg)
+    draws = NavigationEnv(dataclasses.replace(cfg, device="cpu"))
+    env._sample_episodes = lambda n: tensors.to(draws._sample_episodes(n), env.device)
     obs = env.reset()
     out: dict[str, list[torch.Tensor]] = {"position": [], "reward": [], "depth": [], "occupancy": [], "visibility": []}
     for action in actions:
@@ -37,7 +42,8 @@ def _rollout(cfg: NavigationConfig, actions: torch.Tensor) -> dict[str, torch.Te
 
 
 def test_a_seeded_rollout_on_the_gpu_agrees_with_the_cpu(gpu):
-    cfg = NavigationConfig(n_envs=8, grid_maps=True, seed=3, scene=SceneConfig(kind="forest", sparsity=10.0))
+    scene = SceneConfig(kind="forest", sparsity=10.0)
+    cfg = NavigationConfig(n_envs=8, grid_maps=True, seed=3, scene=scene, episode_time=0.5, sync_free=True)
     g = torch.Generator().manual_seed(0)
     actions = torch.tensor([0.0, 0.0, 9.81]) + 3.0 * (2 * torch.rand(40, 8, 3, generator=g) - 1)
     cpu = _rollout(cfg, actions)
@@ -47,6 +53,33 @@ def test_a_seeded_rollout_on_the_gpu_agrees_with_the_cpu(gpu):
     assert (cuda["depth"] - cpu["depth"]).abs().gt(1e-2).float().mean() < 1e-3  # (silhouette pixels may differ)
     for key in ("occupancy", "visibility"):  # voxels on a face may fall either way under other rounding
         assert (cuda[key] != cpu[key]).float().mean() < 1e-3, key
+
+
+def test_the_sync_free_step_never_synchronises_the_gpu(gpu):
+    """CUDA's own check of what HostSyncCounter asserts on the CPU (tests/envs/test_sync_free_step.py): with the
+    sync debug mode at "error", any step that waits for the GPU raises."""
+    from mad.envs.curriculum import CurriculumConfig
+
+    cfg = NavigationConfig(
+        n_envs=16,
+        device=str(gpu),
+        grid_maps=True,
+        seed=2,
+        episode_time=1.0,
+        curriculum=CurriculumConfig(enabled=True, window=4),
+    )
+    env = NavigationEnv(cfg)
+    assert env.sync_free
+    env.reset()
+    actions = torch.tensor([0.0, 0.0, 9.81], device=gpu) + 6.0 * (2 * torch.rand(60, 16, 3, device=gpu) - 1)
+    torch.cuda.synchronize(gpu)
+    torch.cuda.set_sync_debug_mode("error")
+    try:
+        for action in actions:
+            env.step(action)
+    finally:
+        torch.cuda.set_sync_debug_mode("default")
+    assert env.curriculum.difficulty >= 0.0
 
 
 def test_the_world_model_loss_and_gradient_on_the_gpu_agree_with_the_cpu(gpu):

@@ -48,20 +48,20 @@ class ReplayWriter:
 
     def start(self, obs: dict[str, Tensor]) -> None:
         self.is_first = torch.ones_like(self.is_first)
-        self._add_first(torch.arange(self.env.n_envs, device=self.env.device), obs)
+        self._add_first(obs)
 
-    def _add_first(self, ids: Tensor, obs: dict[str, Tensor]) -> None:
-        k = ids.numel()
-        device = self.env.device
+    def _add_first(self, obs: dict[str, Tensor], where: Tensor | None = None) -> None:
+        """The first entries of the episodes that start in the envs ``where`` marks (all if None)."""
+        n, device = self.env.n_envs, self.env.device
         self.replay.add(
             {
-                **_entry_observation(obs, ids),
-                "action": torch.zeros(k, 3, device=device),
-                "reward": torch.zeros(k, device=device),
-                "continuation": torch.ones(k, dtype=torch.bool, device=device),
-                "is_first": torch.ones(k, dtype=torch.bool, device=device),
+                **_entry_observation(obs),
+                "action": torch.zeros(n, 3, device=device),
+                "reward": torch.zeros(n, device=device),
+                "continuation": torch.ones(n, dtype=torch.bool, device=device),
+                "is_first": torch.ones(n, dtype=torch.bool, device=device),
             },
-            ids,
+            where=where,
         )
 
     @torch.no_grad()
@@ -77,14 +77,15 @@ class ReplayWriter:
                 "is_first": torch.zeros(n, dtype=torch.bool, device=env.device),
             }
         )
-        self.is_first = torch.zeros_like(self.is_first)
         if "episode" in info:
-            self._add_first(info["episode"]["env_ids"], obs)
-            self.is_first[info["episode"]["env_ids"]] = True
+            self.is_first = info["episode"]["done"].clone()
+            self._add_first(obs, self.is_first)
+        else:
+            self.is_first = torch.zeros_like(self.is_first)
 
 
-def _entry_observation(obs: dict[str, Tensor], ids: Tensor | None = None) -> dict[str, Tensor]:
-    return {key: (obs[key] if ids is None else obs[key][ids]).detach() for key in ENTRY_KEYS if key in obs}
+def _entry_observation(obs: dict[str, Tensor]) -> dict[str, Tensor]:
+    return {key: obs[key].detach() for key in ENTRY_KEYS if key in obs}
 
 
 class Collector:

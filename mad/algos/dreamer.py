@@ -182,7 +182,7 @@ class Actor(nn.Module):
         return torch.tanh(mean), self.min_std + (self.max_std - self.min_std) * torch.sigmoid(std + self.std_offset)
 
     def forward(self, feature: Tensor) -> Independent:
-        return Independent(Normal(*self._mean_std(feature)), 1)
+        return Independent(Normal(*self._mean_std(feature), validate_args=False), 1, validate_args=False)
 
     def mean_action(self, feature: Tensor) -> Tensor:
         """The distribution's mean [..., A] without building it (what an exported policy computes)."""

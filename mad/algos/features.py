@@ -115,9 +115,7 @@ class MADFeatures:
         """One ``env.step(action)`` (m/s^2) that returned ``obs, reward, terminated, truncated, info``."""
         with torch.no_grad():
             self.action = normalise_action(self.env, action.detach())
-        self.is_first = torch.zeros_like(self.is_first)
-        if "episode" in info:
-            self.is_first[info["episode"]["env_ids"]] = True
+        self.is_first = info["episode"]["done"].clone() if "episode" in info else torch.zeros_like(self.is_first)
         if self.trainable:
             self.writer.record(action, obs, reward, terminated, info)
         self.collected += self.env.n_envs * self.world_size  # (all ranks')

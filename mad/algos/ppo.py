@@ -145,7 +145,8 @@ class GaussianHead(nn.Module):
 
     def forward(self, x: Tensor) -> Independent:
         mean = self.mean_action(x)
-        return Independent(Normal(mean, self.log_std.clamp(min=self.min_log_std).exp().expand_as(mean)), 1)
+        std = self.log_std.clamp(min=self.min_log_std).exp().expand_as(mean)
+        return Independent(Normal(mean, std, validate_args=False), 1, validate_args=False)  # (checks read on the host)
 
     def mean_action(self, x: Tensor) -> Tensor:
         return torch.tanh(self.net(x))

@@ -82,8 +82,10 @@ class Replay:
     def size(self) -> int:
         return int(self.count.clamp(max=self.length).sum())
 
-    def add(self, entry: dict[str, Tensor], envs: Tensor | None = None) -> None:
-        """Append one entry per env of ``envs`` (all envs if None); maps as bool [n, V], depth in metres."""
+    def add(self, entry: dict[str, Tensor], envs: Tensor | None = None, where: Tensor | None = None) -> None:
+        """Append one entry per env of ``envs`` (all envs if None; maps as bool [n, V], depth in metres), or, with
+        ``where`` [n_envs] bool and entries for every env, to the envs it marks only: fixed shapes (the other envs'
+        next slots are rewritten with what they hold)."""
         envs = torch.arange(self.n_envs, device=self.device) if envs is None else envs
         if envs.numel() == 0:
             return
@@ -91,9 +93,13 @@ class Replay:
         for key, value in entry.items():
             if key in self.map_keys:
                 value = pack(value)
-            self.data[key][envs, slot] = value.to(self.data[key].dtype)
-        self.position[envs] = (slot + 1) % self.length
-        self.count[envs] += 1
+            value = value.to(self.data[key].dtype)
+            if where is not None:
+                value = torch.where(where.view(-1, *[1] * (value.dim() - 1)), value, self.data[key][envs, slot])
+            self.data[key][envs, slot] = value
+        step = 1 if where is None else where.long()
+        self.position[envs] = (slot + step) % self.length
+        self.count[envs] += step
 
     def sample(
         self,

@@ -155,17 +155,24 @@ class RunClock:
 
 
 class EpisodeStats:
-    """Accumulates the env's finished-episode records (``info["episode"]``) and its per-step unweighted reward
-    terms (``info["reward_terms"]``) until :meth:`pop` averages them."""
+    """Accumulates the env's finished-episode records (``info["episode"]``, the rows its ``done`` marks) and its
+    per-step unweighted reward terms (``info["reward_terms"]``) until :meth:`pop` averages them. The sums stay
+    on the env's device: adding reads nothing on the host."""
 
     def __init__(self) -> None:
-        self._episodes: list[dict[str, Tensor]] = []
+        self._episode_sums: dict[str, Tensor] = {}
+        self._episodes: Tensor | int = 0
         self._term_sums: dict[str, Tensor] = {}
         self._term_steps = 0
 
     def add(self, info: dict) -> None:
         if "episode" in info:
-            self._episodes.append(info["episode"])
+            episode = info["episode"]
+            done = episode["done"]
+            for key in EPISODE_KEYS:
+                value = torch.where(done, episode[key].float(), 0.0).sum(dtype=torch.float64)
+                self._episode_sums[key] = self._episode_sums.get(key, 0.0) + value
+            self._episodes = self._episodes + done.sum()
         terms = info.get("reward_terms", {})
         for name, term in terms.items():
             self._term_sums[name] = self._term_sums.get(name, 0.0) + term.detach().sum(dtype=torch.float64)
@@ -177,11 +184,11 @@ class EpisodeStats:
         of the finished episodes' records as ``episode/<key>`` (absent if none ended)."""
         out = {f"reward/{name}": float(total) / self._term_steps for name, total in self._term_sums.items()}
         self._term_sums, self._term_steps = {}, 0
-        if self._episodes:
-            merged = {key: torch.cat([e[key].float() for e in self._episodes]) for key in EPISODE_KEYS}
-            out.update({f"episode/{key}": float(value.mean()) for key, value in merged.items()})
-            out["episode/count"] = float(merged["return"].numel())
-        self._episodes = []
+        count = int(self._episodes)
+        if count:
+            out.update({f"episode/{key}": float(total) / count for key, total in self._episode_sums.items()})
+            out["episode/count"] = float(count)
+        self._episode_sums, self._episodes = {}, 0
         return out
 
 

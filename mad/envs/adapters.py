@@ -36,18 +36,10 @@ except ModuleNotFoundError:  # the optional ``rsl`` extra is not installed; RslR
 Observation = dict[str, Tensor]
 
 
-def _scatter_episode_stats(episode: dict[str, Tensor], n_envs: int) -> dict[str, Tensor]:
-    """Spread the env's per-finished-episode records (indexed by ``episode["env_ids"]``) over all ``n_envs`` rows,
-    zero where no episode finished: gymnasium's batched-info layout."""
-    ids = episode["env_ids"]
-    batched = {}
-    for key, value in episode.items():
-        if key == "env_ids":
-            continue
-        full = torch.zeros(n_envs, dtype=value.dtype, device=value.device)
-        full[ids] = value
-        batched[key] = full
-    return batched
+def _batched_episode_stats(episode: dict[str, Tensor]) -> dict[str, Tensor]:
+    """The env's episode records over all rows, zero where no episode finished: gymnasium's batched-info layout."""
+    done = episode["done"]
+    return {key: torch.where(done, value, torch.zeros_like(value)) for key, value in episode.items() if key != "done"}
 
 
 class GymVectorEnv(gymnasium.vector.VectorEnv[Observation, Tensor, Tensor]):
@@ -115,7 +107,7 @@ class GymVectorEnv(gymnasium.vector.VectorEnv[Observation, Tensor, Tensor]):
         if "episode" in info:
             done = terminated | truncated
             infos["final_obs"], infos["_final_obs"] = info["final_observation"], done
-            episode = _scatter_episode_stats(info["episode"], self.num_envs)
+            episode = _batched_episode_stats(info["episode"])
             infos["final_info"], infos["_final_info"] = {"episode": episode, "_episode": done}, done
         return obs, reward, terminated, truncated, infos
 
@@ -193,8 +185,9 @@ class RslRlVecEnv(_RslRlVecEnvBase):
         obs, reward, terminated, truncated, info = self.env.step(self.scale_actions(actions))
         self._obs = self._groups(obs)
         extras: dict[str, Any] = {"time_outs": truncated}
-        if "episode" in info:
-            episode = info["episode"]
+        if "episode" in info and info["episode"]["done"].any():
+            done = info["episode"]["done"]
+            episode = {key: value[done] for key, value in info["episode"].items()}
             extras["log"] = {
                 "/episode/return": episode["return"],
                 "/episode/length": episode["length"].float(),

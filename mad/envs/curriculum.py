@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import torch
 from torch import Tensor
 
 from mad.config import ConfigError, check_interval, check_range
@@ -43,44 +44,55 @@ class CurriculumConfig:
 
 
 class Curriculum:
-    """The difficulty of an env's next episodes (1 when disabled) and the success counts of the current window."""
+    """The difficulty of an env's next episodes (1 when disabled) and the success counts of the current window,
+    kept as 0-d tensors on the env's device so that recording finished episodes reads nothing on the host."""
 
-    def __init__(self, cfg: CurriculumConfig):
+    def __init__(self, cfg: CurriculumConfig, device: torch.device | str = "cpu"):
         self.cfg = cfg
-        self.difficulty = cfg.start if cfg.enabled else 1.0
-        self.episodes, self.successes = 0, 0
-
-    def _interpolate(self, pair: tuple[float, float]) -> float:
-        return pair[0] + (pair[1] - pair[0]) * self.difficulty
+        self.level = torch.tensor(cfg.start if cfg.enabled else 1.0, dtype=torch.float64, device=device)
+        self.episodes = torch.zeros((), dtype=torch.long, device=device)
+        self.successes = torch.zeros((), dtype=torch.long, device=device)
 
     @property
-    def obstacle_fraction(self) -> float:
+    def difficulty(self) -> float:
+        """The current difficulty (a host read of :attr:`level`)."""
+        return float(self.level)
+
+    def _interpolate(self, pair: tuple[float, float]) -> Tensor:
+        return pair[0] + (pair[1] - pair[0]) * self.level
+
+    @property
+    def obstacle_fraction(self) -> Tensor | float:
         return self._interpolate(self.cfg.obstacles) if self.cfg.enabled else 1.0
 
     @property
-    def speed_scale(self) -> float:
+    def speed_scale(self) -> Tensor | float:
         return self._interpolate(self.cfg.speed) if self.cfg.enabled else 1.0
 
-    def record(self, success: Tensor) -> bool:
-        """Count finished episodes (``success`` [k] bool); True when the difficulty changed."""
-        if not self.cfg.enabled or success.numel() == 0:
-            return False
-        self.episodes += success.numel()
-        self.successes += int(success.sum())
-        if self.episodes < self.cfg.window:
-            return False
-        rate = self.successes / self.episodes
-        self.episodes, self.successes = 0, 0
-        before = self.difficulty
-        if rate >= self.cfg.raise_above:
-            self.difficulty = min(1.0, self.difficulty + self.cfg.step)
-        elif rate < self.cfg.lower_below:
-            self.difficulty = max(0.0, self.difficulty - self.cfg.step)
-        return self.difficulty != before
+    def record(self, success: Tensor, finished: Tensor | None = None) -> Tensor:
+        """Count finished episodes: ``success`` [k] bool of k finished ones, or [n] with ``finished`` [n] marking
+        which envs' episodes ended. Returns whether the difficulty changed (0-d bool tensor)."""
+        if not self.cfg.enabled:
+            return torch.zeros((), dtype=torch.bool, device=self.level.device)
+        if finished is None:
+            finished = torch.ones_like(success)
+        episodes = self.episodes + finished.sum()
+        successes = self.successes + (success & finished).sum()
+        decide = episodes >= self.cfg.window
+        rate = successes / episodes.clamp_min(1)
+        step = torch.where(
+            rate >= self.cfg.raise_above, self.cfg.step, torch.where(rate < self.cfg.lower_below, -self.cfg.step, 0.0)
+        )
+        level = torch.where(decide, (self.level + step).clamp(0.0, 1.0), self.level)
+        changed = level != self.level
+        self.level = level
+        self.episodes, self.successes = (torch.where(decide, 0, count) for count in (episodes, successes))
+        return changed
 
     def state_dict(self) -> dict:
-        return {"difficulty": self.difficulty, "episodes": self.episodes, "successes": self.successes}
+        return {"difficulty": self.difficulty, "episodes": int(self.episodes), "successes": int(self.successes)}
 
     def load_state_dict(self, state: dict) -> None:
-        self.difficulty = float(state["difficulty"])
-        self.episodes, self.successes = int(state["episodes"]), int(state["successes"])
+        self.level.fill_(float(state["difficulty"]))
+        self.episodes.fill_(int(state["episodes"]))
+        self.successes.fill_(int(state["successes"]))

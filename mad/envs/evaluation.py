@@ -87,13 +87,12 @@ def _fly(env: NavigationEnv, policy: Callable[[NavigationEnv], Policy], episodes
             lengths += ~counted
             if "episode" in info:
                 episode = info["episode"]
-                fresh = ~counted[episode["env_ids"]]
-                ids = episode["env_ids"][fresh]
+                fresh = episode["done"] & ~counted
                 for key, value in episode.items():
-                    if key != "env_ids":
+                    if key != "done":
                         records.setdefault(key, torch.zeros(episodes, device=env.device, dtype=torch.float32))
-                        records[key][ids] = value[fresh].float()
-                counted[ids] = True
+                        records[key] = torch.where(fresh, value.float(), records[key])
+                counted |= fresh
             if counted.all():
                 break
     if not counted.all():

@@ -38,7 +38,7 @@ from mad.sim.fusion import REFERENCE_MAPS, HitFusion
 from mad.sim.geometry import safe_norm
 from mad.sim.gridmap import Grid, GridConfig, occupancy
 from mad.sim.scene import Scene, SceneConfig, generate_scene
-from mad.sim.visibility_history import make_history
+from mad.sim.visibility_history import make_history, restart_where
 
 PROPRIOCEPTION_DIM = 9
 PRIVILEGED_HEIGHT = 13  # index of the height above the ground in the privileged state
@@ -100,6 +100,10 @@ class NavigationConfig:
     grid: GridConfig = field(default_factory=GridConfig)
     reference_maps: bool = False  # also "fusion" / "fusion_no_ground" (mad.sim.fusion): classical occupancy references
     curriculum: CurriculumConfig = field(default_factory=CurriculumConfig)  # training only (mad.envs.curriculum)
+    # Fixed-shape kernels that never read device values on the host (for GPUs: the step queues its kernels without
+    # waiting); null: on when env.device is CUDA (without reference maps). Same maps and depth; on the CPU the
+    # culled kernels are faster. New episodes are then drawn for every env at every step and kept where one ended.
+    sync_free: bool | None = None
 
     def __post_init__(self) -> None:
         check_range("env.n_envs", self.n_envs, 1, 1 << 22)
@@ -115,6 +119,11 @@ class NavigationConfig:
             raise ConfigError("env.reference_maps=true needs env.grid_maps=true (the references are scored on them)")
         if not (self.device == "cpu" or self.device.startswith("cuda")):
             raise ConfigError(f"env.device={self.device!r} is not allowed; use cpu or cuda[:index]")
+        if self.sync_free and self.reference_maps:
+            raise ConfigError(
+                "env.sync_free=true cannot build env.reference_maps (per-env point sets in host loops); "
+                "set one of them to false"
+            )
 
 
 def target_velocity(position: Tensor, target: Tensor, max_speed: Tensor) -> Tensor:
@@ -275,16 +284,19 @@ class NavigationEnv:
         self.dt = cfg.dynamics.dt
         self.max_episode_steps = max(1, round(cfg.episode_time / self.dt))
         self.generator = torch.Generator(device=self.device).manual_seed(cfg.seed)
-        self.camera = Camera(cfg.camera, self.device, compile=cfg.compile) if cfg.render_depth else None
+        auto = self.device.type == "cuda" and not cfg.reference_maps
+        self.sync_free = auto if cfg.sync_free is None else cfg.sync_free
+        camera, grid = (cfg.camera, cfg.grid) if cfg.render_depth else (None, None)
+        self.camera = Camera(camera, self.device, compile=cfg.compile, sync_free=self.sync_free) if camera else None
         self.profile: dict[str, float] | None = None  # set to {} to accumulate seconds per phase
-        self.grid = Grid(cfg.grid, self.device, compile=cfg.compile) if cfg.grid_maps else None
+        self.grid = Grid(grid, self.device, compile=cfg.compile, sync_free=self.sync_free) if cfg.grid_maps else None
         self.visibility = make_history(self.grid, self.n_envs) if self.grid is not None else None
         self.fusion = HitFusion(self.grid, self.n_envs) if cfg.reference_maps else None
         compiled = torch.compile if cfg.compile else (lambda fn: fn)
         self._transition = compiled(transition)
         self._state_observation = compiled(state_observation)
         n = self.n_envs
-        self.curriculum = Curriculum(cfg.curriculum)
+        self.curriculum = Curriculum(cfg.curriculum, self.device)
         self._pool: EpisodeSpec | None = None  # pre-sampled episodes, drawn in order by resets
         self._pool_next = 0
         spec = self._draw_episodes(n)
@@ -384,8 +396,13 @@ class NavigationEnv:
             raise TypeError(f"action must be a torch.Tensor of shape ({self.n_envs}, 3), got {type(action).__name__}")
         if action.shape != (self.n_envs, 3):
             raise ValueError(f"action has shape {tuple(action.shape)}; expected ({self.n_envs}, 3) = (n_envs, xyz)")
-        if not torch.isfinite(action).all():
-            bad = (~torch.isfinite(action).all(-1)).nonzero()[:, 0].tolist()[:8]
+        finite = torch.isfinite(action).all(-1)
+        if self.sync_free:  # checked on the device: a GPU reports it at its next synchronisation
+            torch._assert_async(
+                finite.all(), "action contains NaN or inf; actions must be finite accelerations in m/s^2"
+            )
+        elif not finite.all():
+            bad = (~finite).nonzero()[:, 0].tolist()[:8]
             raise ValueError(f"action contains NaN or inf (envs {bad}); actions must be finite accelerations in m/s^2")
 
     def _step(self, action: Tensor):
@@ -428,26 +445,25 @@ class NavigationEnv:
             self.min_clearance = torch.minimum(self.min_clearance, clearance - cfg.drone_radius)
             self.episode_return += reward.detach()
             self.state = state
-        done_ids = (terminated | truncated).nonzero()[:, 0]
+        done = terminated | truncated
         info: dict = {"reward_terms": terms, "final_state": state, "success": success, "collision": collided}
+        if self.sync_free:
+            info["episode"] = self._episode_record(done, success, collided, time_out, outside)
+            self.curriculum.record(success, done)
+            self.obs = obs = self._restart_where(done, state, info)
+            return obs, reward, terminated, truncated, info
+        done_ids = done.nonzero()[:, 0]
         if done_ids.numel() == 0:
             obs = self._observe(state, self.scene, self.mount, self.max_speed)
             info["final_observation"] = obs
         else:
-            info["episode"] = self._episode_record(done_ids, success, collided, time_out, outside)
+            info["episode"] = self._episode_record(done, success, collided, time_out, outside)
             if self.curriculum.record(success[done_ids]):
                 self._pool = None  # the next episodes at the new difficulty
             n = self.n_envs
             spec = self._draw_episodes(done_ids.numel())
             fresh = self._start_state(spec)
-            # One observation pass over the pre-reset batch and the new episodes' first states together.
-            both = self._observe(
-                tensors.cat(state, fresh),
-                tensors.cat(self.scene, spec.scene),
-                torch.cat([self.mount, spec.mount]),
-                torch.cat([self.max_speed, spec.max_speed]),
-                done_ids,
-            )
+            both = self._observe_ends_and_starts(state, spec, fresh, fresh_ids=done_ids)
             info["final_observation"] = {key: value[:n] for key, value in both.items()}
             obs = {key: value[:n].clone() for key, value in both.items()}
             for key, value in both.items():
@@ -456,30 +472,60 @@ class NavigationEnv:
         self.obs = obs
         return obs, reward, terminated, truncated, info
 
-    def _episode_record(self, ids: Tensor, success: Tensor, collided: Tensor, time_out: Tensor, outside: Tensor):
-        steps = self.episode_step[ids]
-        duration = steps.float() * self.dt
+    def _observe_ends_and_starts(self, state: QuadState, spec: EpisodeSpec, fresh: QuadState, **restart):
+        """One observation pass over the pre-reset batch (rows ``[:n]``) and the new episodes' first states
+        ``fresh`` of ``spec`` (rows ``[n:]``); ``restart``: the ``fresh_ids`` or ``finished`` of :meth:`_observe`."""
+        return self._observe(
+            tensors.cat(state, fresh),
+            tensors.cat(self.scene, spec.scene),
+            torch.cat([self.mount, spec.mount]),
+            torch.cat([self.max_speed, spec.max_speed]),
+            **restart,
+        )
+
+    def _episode_record(self, done: Tensor, success: Tensor, collided: Tensor, time_out: Tensor, outside: Tensor):
+        """Every env's episode so far [n] (``done``: the envs whose episode ended with this step; the other rows
+        describe unfinished episodes and are to be ignored)."""
+        steps = self.episode_step.clone()
         return {
-            "env_ids": ids,
-            "return": self.episode_return[ids].clone(),
-            "length": steps.clone(),
-            "time": duration,
-            "success": success[ids],
-            "collision": collided[ids],
+            "done": done,
+            "return": self.episode_return.clone(),
+            "length": steps,
+            "time": steps.float() * self.dt,
+            "success": success,
+            "collision": collided,
             # exactly one end reason per episode, by precedence: collision, success, out of arena, time out
-            "out_of_arena": outside[ids] & ~success[ids] & ~collided[ids],
-            "time_out": time_out[ids] & ~outside[ids] & ~success[ids] & ~collided[ids],
-            "path_length": self.path_length[ids].clone(),
-            "final_distance": (self.state.position[ids] - self.scene.target[ids]).detach().norm(dim=-1),
-            "arrival_time": torch.where(
-                self.arrival_step[ids] > 0, self.arrival_step[ids].float() * self.dt, torch.nan
-            ),
-            "peak_speed": self.peak_speed[ids].clone(),
-            "mean_speed": self.speed_sum[ids] / steps.float(),
-            "min_clearance": self.min_clearance[ids].clone(),
-            "max_speed": self.max_speed[ids].clone(),
-            "difficulty": torch.full(ids.shape, self.curriculum.difficulty, device=self.device),
+            "out_of_arena": outside & ~success & ~collided,
+            "time_out": time_out & ~outside & ~success & ~collided,
+            "path_length": self.path_length.clone(),
+            "final_distance": (self.state.position - self.scene.target).detach().norm(dim=-1),
+            "arrival_time": torch.where(self.arrival_step > 0, self.arrival_step.float() * self.dt, torch.nan),
+            "peak_speed": self.peak_speed.clone(),
+            "mean_speed": self.speed_sum / steps.float(),
+            "min_clearance": self.min_clearance.clone(),
+            "max_speed": self.max_speed.clone(),
+            "difficulty": self.curriculum.level.float().expand(self.n_envs).clone(),
         }
+
+    def _restart_where(self, done: Tensor, state: QuadState, info: dict) -> dict[str, Tensor]:
+        """The reset of the sync-free step: a new episode drawn for every env, started where ``done`` [n]; one
+        observation pass over every env's last state and every new episode's first (2n rows), merged by
+        ``done``. Returns the observation; ``info["final_observation"]`` gets the last states' one."""
+        n = self.n_envs
+        spec = self._sample_episodes(n)
+        fresh = self._start_state(spec)
+        both = self._observe_ends_and_starts(state, spec, fresh, finished=done)
+        info["final_observation"] = {key: value[:n] for key, value in both.items()}
+        obs = {key: tensors.where(done, value[n:], value[:n]) for key, value in both.items()}
+        self.scene = tensors.where(done, spec.scene, self.scene)
+        self.params = tensors.where(done, spec.params, self.params)
+        self.mount = tensors.where(done, spec.mount, self.mount)
+        self.max_speed = tensors.where(done, spec.max_speed, self.max_speed)
+        self.state = self.state.where(done, fresh)
+        for name in ("episode_step", "episode_return", "path_length", "arrival_step", "peak_speed", "speed_sum"):
+            setattr(self, name, torch.where(done, 0, getattr(self, name)))
+        self.min_clearance = torch.where(done, torch.inf, self.min_clearance)
+        return obs
 
     def _sample_episodes(self, n: int) -> EpisodeSpec:
         scene = generate_scene(self.cfg.scene, n, self.generator, self.device, self.curriculum.obstacle_fraction)
@@ -538,11 +584,18 @@ class NavigationEnv:
         self.min_clearance[ids] = torch.inf
 
     def _observe(
-        self, state: QuadState, scene: Scene, mount: Tensor, max_speed: Tensor, fresh_ids: Tensor | None = None
+        self,
+        state: QuadState,
+        scene: Scene,
+        mount: Tensor,
+        max_speed: Tensor,
+        fresh_ids: Tensor | None = None,
+        finished: Tensor | None = None,
     ) -> dict[str, Tensor]:
         """Observation of ``state``: one row per env, then (when ``fresh_ids`` is given) one row per new episode
-        starting in the envs ``fresh_ids``. The map builders (visibility history, references) take the envs'
-        frames, then restart for the new episodes with their first frames."""
+        starting in the envs ``fresh_ids``, or (``finished`` [n] bool) one row per env of which the new
+        episodes of the envs ``finished`` start. The map builders (visibility history, references) take the
+        envs' frames, then restart for the new episodes with their first frames."""
         with self._phase("observation"):
             proprio, privileged = self._state_observation(state, scene, max_speed, self.cfg.privileged_obstacles)
         obs = {"proprioception": proprio, "privileged": privileged}
@@ -557,7 +610,9 @@ class NavigationEnv:
                 position, frame = state.position.detach(), yaw_rotation(state.heading.detach())
                 obs["occupancy"] = occupancy(self.grid, scene, position, frame)
                 frames = (obs["depth"], self.camera, origin, rotation, position, frame)
-                if fresh_ids is None:
+                if finished is not None:
+                    obs["visibility"] = restart_where(self.visibility, finished, *frames)
+                elif fresh_ids is None:
                     obs["visibility"] = self.visibility.update(*frames)
                     if self.fusion is not None:
                         obs.update(self.fusion.update(*frames))

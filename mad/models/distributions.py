@@ -13,7 +13,6 @@
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor
 
 
@@ -59,6 +58,12 @@ class TwoHot:
         return -(self.encode(target).detach() * torch.log_softmax(logits, -1)).sum(-1)
 
 
+def one_hot(index: Tensor, classes: int, dtype: torch.dtype) -> Tensor:
+    """``F.one_hot(index, classes)`` in ``dtype``, as a comparison: ``F.one_hot`` reads the index range on the
+    host (a GPU synchronisation per latent sample)."""
+    return (index[..., None] == torch.arange(classes, device=index.device)).to(dtype)
+
+
 def unimix_probs(logits: Tensor, unimix: float) -> Tensor:
     """``(1 - unimix) softmax(logits) + unimix / classes`` over the last axis."""
     probs = torch.softmax(logits, -1)
@@ -72,7 +77,7 @@ def categorical_sample(logits: Tensor, unimix: float, generator: torch.Generator
     cdf = probs.detach().float().cumsum(-1)
     u = torch.rand(*cdf.shape[:-1], 1, generator=generator, device=cdf.device, dtype=cdf.dtype) * cdf[..., -1:]
     index = (cdf <= u).sum(-1).clamp_max(probs.shape[-1] - 1)
-    sample = F.one_hot(index, probs.shape[-1]).to(probs.dtype)
+    sample = one_hot(index, probs.shape[-1], probs.dtype)
     return sample + probs - probs.detach()
 
 
@@ -84,12 +89,12 @@ def categorical_from_noise(logits: Tensor, unimix: float, noise: Tensor) -> Tens
     eps = torch.finfo(noise.dtype).eps
     gumbel = -torch.log(-torch.log(noise.clamp(eps, 1.0 - eps)))
     index = (torch.log(unimix_probs(logits, unimix)) + gumbel).argmax(-1)
-    return F.one_hot(index, logits.shape[-1]).to(logits.dtype)
+    return one_hot(index, logits.shape[-1], logits.dtype)
 
 
 def categorical_mode(logits: Tensor) -> Tensor:
     """The most likely class of each group as one-hot [..., groups, classes] (no gradient)."""
-    return F.one_hot(logits.argmax(-1), logits.shape[-1]).to(logits.dtype)
+    return one_hot(logits.argmax(-1), logits.shape[-1], logits.dtype)
 
 
 def categorical_kl(probs_p: Tensor, probs_q: Tensor) -> Tensor:

@@ -56,9 +56,13 @@ class Camera:
         device: torch.device | str = "cpu",
         tile_shape: tuple[int, int] = (6, 8),
         compile: bool = False,
+        sync_free: bool = False,
     ) -> None:
         self.cfg = cfg
         self.device = torch.device(device)
+        # Cast every pixel against every obstacle (fixed shapes, for GPUs) instead of culling (the culled pairs'
+        # count is read on the host).
+        self.sync_free = sync_free
         self.fx = (cfg.width / 2) / math.tan(cfg.hfov_deg * DEG / 2)
         self.fy = (cfg.height / 2) / math.tan(cfg.vfov_deg * DEG / 2)
         self.cx, self.cy = cfg.width / 2, cfg.height / 2
@@ -114,12 +118,17 @@ class Camera:
 
         Every (env, obstacle) pair is culled by range and by the exact image rectangle of a bounding capsule; the
         surviving pairs are cast only over the image tiles that rectangle touches, and the hits are min-reduced
-        into the image. The result equals casting every pixel against every obstacle.
+        into the image. The result equals casting every pixel against every obstacle, which is what the camera
+        does when ``sync_free``.
         """
         n = origin.shape[0]
         directions = torch.einsum("ij,nkj->nik", self.pixel_directions, rotation)  # [n, R, 3] world frame
         t = ground_ray_hit(origin, directions, scene.ground_height).reshape(-1)  # [n * R]
-        if scene.obstacle_mask.shape[1]:
+        if self.sync_free:
+            for family in scene.families:
+                if family.count:
+                    t = torch.minimum(t, family.ray_hit(origin, directions).amin(-1).reshape(-1))
+        elif scene.obstacle_mask.shape[1]:
             overlap = self._tile_overlap(scene, origin, rotation)  # [K_total, n, tiles]
             per_family = overlap.flatten(1).sum(-1).split([family.count for family in scene.families])
             counts = torch.stack([c.sum() for c in per_family]).tolist()  # one sync for all families

@@ -120,7 +120,7 @@ class Boxes(_Batched):
         clamped = torch.maximum(torch.minimum(local, half), -half)
         excess = local.abs() - half
         inside = excess.amax(-1, keepdim=True) <= 0
-        face = torch.nn.functional.one_hot(excess.argmax(-1), 3).bool()  # nearest face axis when inside
+        face = excess.argmax(-1, keepdim=True) == torch.arange(3, device=excess.device)  # nearest face axis when inside
         snapped = torch.where(face, torch.where(local >= 0, half, -half), local)
         surface = torch.where(inside, snapped, clamped)
         return self.center[:, None] + torch.einsum("nkij,npkj->npki", self.rotation, surface)

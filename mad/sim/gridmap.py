@@ -114,9 +114,18 @@ class Grid:
     (local frame, flat-index order).
     """
 
-    def __init__(self, cfg: GridConfig | None = None, device: torch.device | str = "cpu", compile: bool = False):
+    def __init__(
+        self,
+        cfg: GridConfig | None = None,
+        device: torch.device | str = "cpu",
+        compile: bool = False,
+        sync_free: bool = False,
+    ):
         self.cfg = cfg = cfg if cfg is not None else GridConfig()
         self.device = torch.device(device)
+        # Fixed-shape kernels whose sizes never depend on the data (no host reads; for GPUs): occupancy over every
+        # (env, obstacle, tile) instead of the culled ones, visibility walks of the static step bound.
+        self.sync_free = sync_free
         self.shape = cfg.shape
         x, y, z = self.shape
         self.n_voxels = x * y * z
@@ -128,7 +137,7 @@ class Grid:
         )
         cx, cy, cz = torch.meshgrid(*self.axis_centers, indexing="ij")
         self.centers = torch.stack([cx, cy, cz], -1).reshape(-1, 3)
-        self.backend = _resolve_backend(cfg, self.device)
+        self.backend = _resolve_backend(cfg, self.device, sync_free)
         self.anchor_x, self.anchor_y = _anchor_axes(self.low, self.voxel_size, self.shape, self.device)
         self.compiled = compile
         wrap = torch.compile if compile else (lambda fn: fn)
@@ -172,9 +181,10 @@ def walk_steps(max_ray_length: float, voxel_size: float, shape) -> int:
     return max(0, min(sum(shape) - 3, math.floor(math.sqrt(3.0) * length) + 3))
 
 
-def _resolve_backend(cfg: GridConfig, device: torch.device) -> str:
-    """The visibility backend for ``device``: numba kernels on CPU (``auto``), torch elsewhere."""
-    if cfg.backend == "torch" or (cfg.backend == "auto" and device.type != "cpu"):
+def _resolve_backend(cfg: GridConfig, device: torch.device, sync_free: bool = False) -> str:
+    """The visibility backend for ``device``: numba kernels on CPU (``auto``), torch elsewhere or when the kernels
+    must be sync-free."""
+    if cfg.backend == "torch" or (cfg.backend == "auto" and (device.type != "cpu" or sync_free)):
         return "torch"
     from mad.sim.gridmap_cpu import MAX_LEVELS
 
@@ -215,15 +225,26 @@ def occupancy(grid: Grid, scene: Scene, position: Tensor, local_rotation: Tensor
     ):
         if not family.count:
             continue
-        overlap = grid._tiles(family, bounds, position, local_rotation, *geometry)
-        env, entry, tile_x, tile_y = overlap.nonzero().unbind(-1)
+        overlap = grid._tiles(family, bounds, position, local_rotation, *geometry)  # [n, K, tiles x, tiles y]
+        if grid.sync_free:  # every (env, entry, tile); the culled ones write to the dump row
+            env, entry, tile_x, tile_y = _all_indices(overlap.shape, position.device)
+        else:
+            env, entry, tile_x, tile_y = overlap.nonzero().unbind(-1)
         if env.numel():
             rows = family.select(env, entry)
             position_rows, rotation_rows = position.index_select(0, env), local_rotation.index_select(0, env)
             dest, values = fields(rows, env, position_rows, rotation_rows, tile_x, tile_y, *geometry, dump, layout)
+            if grid.sync_free:
+                dest = torch.where(overlap.reshape(-1, 1, 1), dest, dump)
             acc.index_add_(0, dest.reshape(-1), values.reshape(-1, layout[2]))
     occupied = grid._occupied(acc[:-1], scene.ground_height, position, *geometry, layout)
     return occupied.view(n, grid.n_voxels)
+
+
+def _all_indices(shape: torch.Size, device: torch.device) -> tuple[Tensor, ...]:
+    """The index columns of every element of a tensor of ``shape``, in C order: ``nonzero`` of an all-true mask."""
+    grids = torch.meshgrid(*(torch.arange(size, device=device) for size in shape), indexing="ij")
+    return tuple(g.reshape(-1) for g in grids)
 
 
 def _field_layout(max_count: int, nz: int) -> tuple[int, int, int]:
@@ -435,7 +456,7 @@ def current_visibility(
         index, total, constants = grid._ray_setup_core(*args)
         return mark_segments(index, total, constants, grid.shape)
     if not grid.compiled:
-        return _mark(_ray_voxels(*args, trim=True), n, grid.shape, steps)
+        return _mark(_ray_voxels(*args, trim=not grid.sync_free), n, grid.shape, steps)
     # compiled: the setup, then the walk in chunks of _CHUNK steps (one fused kernel each, state in registers);
     # the index writes stay eager (compiled stores of scattered bytes from two threads are much slower)
     chunks = -(-steps // _CHUNK)
@@ -555,7 +576,8 @@ def _ray_setup_core(
 def _ray_voxels(*args, trim: bool = False) -> Tensor:
     """Global flat voxel indices ``env * V + voxel`` [1 + steps', n, P] (int64) visited by each pixel segment,
     in walk order (the arguments of :func:`_ray_setup`); unused slots hold indices in ``[n * V, scratch size)``
-    (see :func:`_slot_layout`). With ``trim`` (eager only) the walk stops at the longest walk of the batch."""
+    (see :func:`_slot_layout`). With ``trim`` (eager only) the walk stops at the longest walk of the batch (a host
+    read of that length)."""
     steps = args[-1]
     index, total, constants = _ray_setup_core(*args)
     if trim:

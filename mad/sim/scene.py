@@ -195,15 +195,21 @@ class Scene:
 
 
 def generate_scene(
-    cfg: SceneConfig, n: int, generator: torch.Generator, device: torch.device, obstacle_fraction: float = 1.0
+    cfg: SceneConfig,
+    n: int,
+    generator: torch.Generator,
+    device: torch.device,
+    obstacle_fraction: float | Tensor = 1.0,
 ) -> Scene:
     """Sample ``n`` scenes of ``cfg.kind``; deterministic given the generator state. With ``obstacle_fraction`` < 1
-    (a curriculum's thinner scenes) each obstacle is kept with that probability; walls always stay."""
-    check_range("obstacle_fraction", obstacle_fraction, 0.0, 1.0)
+    (a curriculum's thinner scenes) each obstacle is kept with that probability; walls always stay. A tensor
+    fraction (a curriculum's level on the device) always draws the keep masks: its value is not read here."""
+    if not isinstance(obstacle_fraction, Tensor):
+        check_range("obstacle_fraction", obstacle_fraction, 0.0, 1.0)
     sampler = _Sampler(generator, device)
     generate = {"cluttered": _cluttered, "forest": _forest, "corridor": _corridor}[cfg.kind]
     scene = generate(cfg, n, sampler)
-    if obstacle_fraction < 1.0:
+    if isinstance(obstacle_fraction, Tensor) or obstacle_fraction < 1.0:
         for family in scene.families:
             family.mask &= torch.rand(family.mask.shape, generator=generator, device=device) < obstacle_fraction
     if cfg.kind == "corridor":

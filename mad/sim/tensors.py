@@ -1,4 +1,4 @@
-"""Batch helpers for dataclasses of tensors whose leading dimension is the env: select, overwrite, copy."""
+"""Batch helpers for dataclasses of tensors whose leading dimension is the env: select, overwrite, merge, copy."""
 
 from __future__ import annotations
 
@@ -30,6 +30,19 @@ def put(batch: T, env_ids: Tensor, rows: T) -> None:
             value[env_ids] = new
         elif value is not None:
             put(value, env_ids, new)
+
+
+def where(condition: Tensor, new: T, old: T) -> T:
+    """Rows of ``new`` where ``condition`` [n] bool holds, of ``old`` elsewhere (same structure): an overwrite of
+    rows in fixed shapes, out of place (autograd history of the kept rows stays)."""
+    if old is None:
+        return None
+    if isinstance(old, Tensor):
+        return torch.where(condition.view(-1, *[1] * (old.dim() - 1)), new, old)
+    fields = dataclasses.fields(old)
+    return dataclasses.replace(
+        old, **{f.name: where(condition, getattr(new, f.name), getattr(old, f.name)) for f in fields}
+    )
 
 
 def clone(batch: T) -> T:

@@ -25,7 +25,8 @@ Both are objects with the same calls: ``reset(ids)`` when envs start new episode
 ``update(depth, camera, camera_origin, camera_rotation, position, rotation, ids=None)``, which adds the frame's
 segments and returns the visibility map [k, V] bool of the envs ``ids`` (all when None) in the local frame of
 ``position`` / ``rotation`` (``world_from_local`` yaw rotations, as everywhere in :mod:`mad.sim.gridmap`), and
-``restart(ids, ...)`` for a step at which envs start new episodes (:func:`restart_update`).
+``restart(ids, ...)`` for a step at which envs start new episodes (:func:`restart_update`; :func:`restart_where`
+in fixed shapes).
 """
 
 from __future__ import annotations
@@ -51,6 +52,11 @@ class AnchorHistory:
         self.map = torch.zeros(n_envs, grid.n_voxels, dtype=torch.bool, device=device)  # [n, V]
         self.position = torch.zeros(n_envs, 3, device=device)
         self.rotation = torch.eye(3, device=device).expand(n_envs, 3, 3).clone()
+
+    @property
+    def state(self) -> tuple[Tensor, ...]:
+        """The per-env state tensors (leading dimension: the env), updated in place."""
+        return self.map, self.position, self.rotation
 
     def reset(self, ids: Tensor) -> None:
         self.map[ids] = False
@@ -82,6 +88,11 @@ class ExactHistory:
         self.words = torch.zeros(n_envs, self.width, self.width, dtype=torch.int64, device=device)  # level bits
         self.origin = torch.zeros(n_envs, 3, dtype=torch.int64, device=device)  # window corner, in cells
         self.placed = torch.zeros(n_envs, dtype=torch.bool, device=device)  # the window holds this episode
+
+    @property
+    def state(self) -> tuple[Tensor, ...]:
+        """The per-env state tensors (leading dimension: the env), updated in place."""
+        return self.words, self.origin, self.placed
 
     def reset(self, ids: Tensor) -> None:
         self.words[ids] = 0
@@ -129,7 +140,7 @@ class ExactHistory:
 
             visible = history_update(words, walk, shape, pose, self._view_constants(), self.grid.shape, self.span)
         else:
-            _or_cells_torch(words, _ray_voxels(*walk, trim=True))
+            _or_cells_torch(words, _ray_voxels(*walk, trim=not self.grid.sync_free))
             visible = _view_torch(words, *_view_geometry(self.grid, self.cell, pose), self.span)
         _store(ids, (self.words, self.origin, self.placed), (words, origin, torch.ones_like(placed)))
         return visible.reshape(words.shape[0], self.grid.n_voxels)
@@ -152,7 +163,7 @@ class ExactHistory:
             & (z_high <= low[:, 2] + LEVELS * cell)
         )
         move = ~(placed & inside)
-        if not move.any():
+        if not self.grid.sync_free and not move.any():
             return words, origin
         centred = torch.cat(
             [
@@ -161,8 +172,11 @@ class ExactHistory:
             ],
             -1,
         ).long()
-        for env in (move & placed).nonzero()[:, 0].tolist():  # (new episodes' words are empty already)
-            words[env] = _shifted(words[env], (centred[env] - origin[env]).tolist())
+        if self.grid.sync_free:  # every window shifted (by zero where it stays), no host reads
+            words.copy_(torch.where((move & placed)[:, None, None], _shifted_all(words, centred - origin), words))
+        else:
+            for env in (move & placed).nonzero()[:, 0].tolist():  # (new episodes' words are empty already)
+                words[env] = _shifted(words[env], (centred[env] - origin[env]).tolist())
         return words, torch.where(move[:, None], centred, origin)
 
     def _walk_setup(self, origin: Tensor, depth, camera: Camera, camera_origin, camera_rotation):
@@ -206,6 +220,22 @@ def restart_update(builder, restart: Tensor, depth, camera, camera_origin, camer
     return torch.cat([ending, starting])
 
 
+def restart_where(builder, finished: Tensor, depth, camera, camera_origin, camera_rotation, position, rotation):
+    """:func:`restart_update` in fixed shapes, for sync-free steps: rows ``[:n]`` of the frame are every env's
+    last frame, rows ``[n:]`` a first frame for every env, of which the envs ``finished`` [n] bool start their
+    new episodes. Returns the maps of all 2n rows (rows ``[n:]`` meaningful where ``finished``): every env's
+    update, then every env's fresh episode from an empty history, kept where ``finished``."""
+    n = finished.shape[0]
+    frames = (camera_origin, camera_rotation, position, rotation)
+    ending = builder.update(depth[:n], camera, *(x[:n] for x in frames))
+    before = [tensor.clone() for tensor in builder.state]
+    builder.reset(torch.arange(n, device=finished.device))
+    starting = builder.update(depth[n:], camera, *(x[n:] for x in frames))
+    for tensor, old in zip(builder.state, before, strict=True):
+        tensor.copy_(torch.where(finished.view(-1, *[1] * (tensor.dim() - 1)), tensor, old))
+    return torch.cat([ending, starting])
+
+
 def make_history(grid: Grid, n_envs: int) -> ExactHistory | AnchorHistory:
     """The visibility history of ``grid.cfg.history`` for ``n_envs`` envs."""
     return ExactHistory(grid, n_envs) if grid.cfg.history == "exact" else AnchorHistory(grid, n_envs)
@@ -243,14 +273,33 @@ def _shifted(words: Tensor, shift: list[int]) -> Tensor:
     return out
 
 
+def _shifted_all(words: Tensor, shift: Tensor) -> Tensor:
+    """:func:`_shifted` of every window at once: words [k, W, W] moved by ``shift`` [k, 3] (int64 cells)."""
+    k, width, _ = words.shape
+    cells = torch.arange(width, device=words.device)
+    source_x, source_y = cells + shift[:, :1], cells + shift[:, 1:2]  # [k, W]: old cell of new cell i
+    inside = ((source_x >= 0) & (source_x < width))[:, :, None] & ((source_y >= 0) & (source_y < width))[:, None, :]
+    envs = torch.arange(k, device=words.device)[:, None, None]
+    block = words[envs, source_x.clamp(0, width - 1)[:, :, None], source_y.clamp(0, width - 1)[:, None, :]]
+    dz = shift[:, 2, None, None]  # [k, 1, 1]
+    up, down = dz.clamp(0, LEVELS - 1), (-dz).clamp(0, LEVELS - 1)
+    kept = torch.where(up > 0, (1 << (LEVELS - up).clamp_max(LEVELS - 1)) - 1, -1)  # logical shift right
+    block = torch.where(dz > 0, (block >> up) & kept, block << down)
+    return torch.where(inside & (dz.abs() < LEVELS), block, 0)
+
+
 def _or_cells_torch(words: Tensor, cells: Tensor) -> None:
     """OR the window cells ``cells`` (global indices ``env * W * W * 64 + cell`` of ``_ray_voxels``; unused slots
     beyond) into ``words`` [k, W, W] in place."""
-    cells = cells.reshape(-1)
-    cells = torch.unique(cells[cells < words.numel() * LEVELS])
-    bits = torch.zeros(words.numel(), dtype=torch.int64, device=words.device)
-    bits.scatter_add_(0, cells >> 6, torch.ones_like(cells) << (cells & 63))  # distinct bits: the sum is the OR
-    words |= bits.view_as(words)
+    # Fixed shapes throughout (no unique / mask select, which read their output size on the host): the unused
+    # slots go to one dump cell past the words, and sorting marks each cell's first copy, so that every bit is
+    # added once and the sum is the OR.
+    cells = cells.reshape(-1).clamp_max(words.numel() * LEVELS).sort().values
+    first = torch.ones_like(cells, dtype=torch.bool)
+    first[1:] = cells[1:] != cells[:-1]
+    bits = torch.zeros(words.numel() + 1, dtype=torch.int64, device=words.device)
+    bits.scatter_add_(0, cells >> 6, first.long() << (cells & 63))
+    words |= bits[:-1].view_as(words)
 
 
 def _view_pose(cell: float, origin: Tensor, position: Tensor, rotation: Tensor) -> Tensor:

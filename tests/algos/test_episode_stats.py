@@ -6,10 +6,12 @@ from mad.algos.run import EPISODE_KEYS, EpisodeStats
 
 
 def _episode(returns: list[float]) -> dict[str, torch.Tensor]:
+    """An env's record: the episodes that ended with ``returns``, and two rows of unfinished ones (ignored)."""
     k = len(returns)
-    record = {key: torch.zeros(k) for key in EPISODE_KEYS}
-    record["return"] = torch.tensor(returns)
-    record["success"] = torch.tensor([True] + [False] * (k - 1))
+    record = {key: torch.zeros(k + 2) for key in EPISODE_KEYS}
+    record["return"] = torch.tensor([*returns, 100.0, -100.0])
+    record["success"] = torch.tensor([True] + [False] * (k - 1) + [True, True])
+    record["done"] = torch.tensor([True] * k + [False, False])
     return record
 
 

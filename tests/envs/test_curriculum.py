@@ -33,8 +33,9 @@ def test_difficulty_ramps_by_one_step_per_window_of_episodes():
         CurriculumConfig(obstacles=(-0.1, 1.0))
 
 
-def _env(curriculum: CurriculumConfig, n_envs: int = 256) -> NavigationEnv:
-    return NavigationEnv(NavigationConfig(n_envs=n_envs, seed=3, render_depth=False, curriculum=curriculum))
+def _env(curriculum: CurriculumConfig, n_envs: int = 256, sync_free: bool = False) -> NavigationEnv:
+    cfg = NavigationConfig(n_envs=n_envs, seed=3, render_depth=False, curriculum=curriculum, sync_free=sync_free)
+    return NavigationEnv(cfg)
 
 
 def test_easy_episodes_keep_a_fraction_of_the_obstacles_and_scale_the_speed():
@@ -52,10 +53,12 @@ def test_easy_episodes_keep_a_fraction_of_the_obstacles_and_scale_the_speed():
     assert full.scene.sdf(centre.expand(full.n_envs, 1, 3))[env, 0] <= 0
 
 
-def test_finished_episodes_raise_the_difficulty_of_the_next_ones():
-    """raise_above=0 raises every window: after a few windows new episodes hold more obstacles."""
+@pytest.mark.parametrize("sync_free", [False, True])
+def test_finished_episodes_raise_the_difficulty_of_the_next_ones(sync_free):
+    """raise_above=0 raises every window: after a few windows new episodes hold more obstacles (in the culled
+    step and in the sync-free one, whose curriculum decides on the device)."""
     cfg = CurriculumConfig(enabled=True, start=0.0, step=0.5, window=8, raise_above=0.0, lower_below=0.0)
-    env = _env(cfg, n_envs=16)
+    env = _env(cfg, n_envs=16, sync_free=sync_free)
     env.reset()
     before = env.scene.obstacle_mask.float().mean()
     ended, generator = 0, torch.Generator().manual_seed(0)

@@ -21,6 +21,7 @@ from mad.envs.navigation import (
     outside_arena,
     target_velocity,
 )
+from mad.sim import tensors
 from mad.sim.camera import CameraConfig
 from mad.sim.dynamics import QuadState
 from mad.sim.geometry import Boxes, Cylinders, Spheres
@@ -224,7 +225,7 @@ def test_an_exit_terminates_with_its_penalty():
     _, reward, terminated, truncated, info = env.step(_hover(env))
     assert terminated.tolist() == [True, False] and not truncated.any()
     assert info["reward_terms"]["exit"].tolist() == [-1.0, 0.0]
-    assert info["episode"]["out_of_arena"].tolist() == [True]
+    assert info["episode"]["out_of_arena"].tolist() == [True, False]
     weights = cfg.reward
     for i in range(2):
         total = sum(
@@ -477,8 +478,8 @@ def test_collision_terminates():
     assert not truncated.any()
     assert info["collision"][0] and info["reward_terms"]["collision"][0] == -1.0
     episode = info["episode"]
-    assert episode["env_ids"].tolist() == [0]
-    assert episode["collision"].tolist() == [True] and episode["success"].tolist() == [False]
+    assert episode["done"].tolist() == [True, False, False, False]  # the record's rows that count
+    assert episode["collision"].tolist() == [True, False, False, False] and not episode["success"].any()
     assert reward[0] < reward[1] - 4.0  # the -5 collision penalty
 
 
@@ -496,15 +497,23 @@ def test_timeout_truncates():
     assert (env.episode_step == 0).all()
 
 
-def test_success_truncates_and_final_observation():
-    env = NavigationEnv(NavigationConfig(n_envs=4, render_depth=True, seed=3, camera=CameraConfig(height=9, width=16)))
+@pytest.mark.parametrize("sync_free", [False, True])
+def test_success_truncates_and_final_observation(sync_free):
+    """The reset of the env whose episode ended, in both steps: the culled one (resets of the finished envs) and
+    the sync-free one (a new episode drawn for every env, kept where one ended)."""
+    camera = CameraConfig(height=9, width=16)
+    env = NavigationEnv(NavigationConfig(n_envs=4, render_depth=True, seed=3, camera=camera, sync_free=sync_free))
     obs0 = env.reset()
     env.scene.target[1] = env.state.position[1] + torch.tensor([0.1, 0.0, 0.0])
+    scene_before = tensors.clone(env.scene)
     obs, _, terminated, truncated, info = env.step(_hover(env))
     assert truncated.tolist() == [False, True, False, False] and not terminated.any()
     episode = info["episode"]
-    assert episode["env_ids"].tolist() == [1]
-    assert episode["success"].tolist() == [True] and not episode["time_out"].any()
+    assert episode["done"].tolist() == [False, True, False, False]
+    assert episode["success"].tolist() == [False, True, False, False] and not episode["time_out"].any()
+    assert torch.equal(env.scene.start[[0, 2, 3]], scene_before.start[[0, 2, 3]])  # the others fly on
+    assert torch.equal(env.scene.spheres.center[[0, 2, 3]], scene_before.spheres.center[[0, 2, 3]])
+    assert env.episode_step.tolist() == [1, 0, 1, 1]
     assert info["reward_terms"]["position"][1].item() == pytest.approx(math.exp(-0.1), rel=1e-4)
     final = info["final_observation"]
     for key in ("proprioception", "privileged"):
@@ -557,8 +566,8 @@ def test_arrival_rule_records_the_arrival_time():
     env.scene.target[0] = env.state.position[0] + torch.tensor([0.1, 0.0, 0.0])
     _, _, _, truncated, info = env.step(_hover(env))
     assert truncated.tolist() == [True, False]
-    assert info["episode"]["arrival_time"].tolist() == pytest.approx([2 * env.dt])
-    assert info["episode"]["time"].tolist() == pytest.approx([2 * env.dt])
+    assert float(info["episode"]["arrival_time"][0]) == pytest.approx(2 * env.dt)
+    assert float(info["episode"]["time"][0]) == pytest.approx(2 * env.dt)
 
 
 def test_leaving_arena_terminates():
@@ -567,7 +576,7 @@ def test_leaving_arena_terminates():
     env.state.position[0, 2] = env.scene.arena_high[0, 2] + 0.5
     _, _, terminated, truncated, info = env.step(_hover(env))
     assert terminated.tolist() == [True, False] and not truncated.any()
-    assert info["episode"]["out_of_arena"].tolist() == [True]
+    assert info["episode"]["out_of_arena"].tolist() == [True, False]
 
 
 # --------------------------------------------------------------------------------------- differentiable mode
