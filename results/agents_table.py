@@ -56,6 +56,15 @@ ROWS = [  # folder, note shown beside it (the README's order)
     ("dreamer-cpu-walls-curriculum-s1", "the same, seed 1; latent mode; sampled"),
     ("mad-dreamer-cpu-walls-scratch-s0", "that recipe from scratch, MAD-Dreamer; latent mode; sampled"),
     ("mad-dreamer-cpu-walls-scratch-s1", "the same, seed 1; latent mode; sampled"),
+    (
+        "mad-dreamer-cpu-walls-curriculum50-s1",
+        "the walls recipe from `mad-wm-cpu-target.pt`, curriculum raised at >= 50 % (PPO's), seed 1, on a shared "
+        "core; latent mode; sampled",
+    ),
+    (
+        "mad-dreamer-cpu-walls-curriculum50-n64-s1",
+        "the same with 64 envs (4x the env steps per update); its 60-minute checkpoint; latent mode; sampled",
+    ),
 ]
 OUTCOMES = ("success_rate", "collision_rate", "out_of_arena_rate", "time_out_rate")
 
