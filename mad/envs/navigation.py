@@ -13,7 +13,8 @@ flight on, and with the survival bonus per step, an exit over the obstacles woul
 target (within ``success_radius``, without collision), which truncates the episode; ``"hold"`` (DiffAero's rule)
 being within ``success_radius`` when the time limit ends the flight, which goes on past the first arrival. Every
 episode record carries ``arrival_time``, the time of the first arrival (NaN if none), and ``final_distance``, the
-distance to the target when the episode ended.
+distance to the target when the episode ended. ``info["episode"]`` holds a record row per env, ``done`` marking
+the rows whose episode ended with this step (present when one did; always with ``sync_free``, see the config).
 Time alignment: the observation returned by ``step`` is rendered from the state *after* the step, and the reward
 scores that same transition.
 """
