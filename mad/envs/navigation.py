@@ -60,7 +60,11 @@ class RewardConfig:
     ``progress`` is not in the paper either (default 0): the weight of the speed toward the target, ``v . (target -
     p) / |target - p|`` (m/s), the rate at which the distance to the target shrinks (so its sum over a flight is the
     distance covered toward the target, a potential-based shaping). Why: under the paper's weights a hover earns
-    about +0.26 per step, and a flight toward the target must beat that before it pays.
+    about +0.26 per step, and a flight toward the target must beat that before it pays. Uncapped, it also pays for
+    speed beyond the target velocity: at 0.1 per m/s a 9 m/s flight nets ~0.5 per step more than one at a 3 m/s
+    target speed after the velocity term, and the MAD-Dreamer runs of issue 23 went through such phases (6-9.5 m/s
+    where 1.5-3 were asked, ending by leaving the arena). ``progress_capped`` caps the rate at the target speed
+    ``|v_tar|`` of eq. (2), which also shrinks near the target (the sum is then no longer the distance covered).
     """
 
     survival: float = 0.3
@@ -73,10 +77,13 @@ class RewardConfig:
     jerk: float = 0.005
     exit: float = 0.0
     progress: float = 0.0
+    progress_capped: bool = False  # the progress rate at most the target speed |v_tar| (see above)
 
     def __post_init__(self) -> None:
         for name in REWARD_TERMS:
             check_range(f"reward.{name}", getattr(self, name), 0.0, 1e3)
+        if not isinstance(self.progress_capped, bool):
+            raise ConfigError(f"reward.progress_capped must be true or false, got {self.progress_capped!r}")
 
 
 @dataclass
@@ -163,17 +170,19 @@ def navigation_reward(
     ``outside`` the arena [n] bool); returns (total [n], unweighted terms)."""
     p, v = state.position, state.velocity
     target = scene.target
+    desired = target_velocity(p, target, max_speed)
+    progress = (v * (target - p)).sum(-1) / safe_norm(target - p)
+    if weights.progress_capped:
+        progress = torch.minimum(progress, safe_norm(desired))
     terms = {
         "survival": torch.full_like(p[:, 0], weights.survival),
         "collision": -collided.to(p.dtype),
         "exit": -(outside & ~collided).to(p.dtype),
-        "velocity": -F.smooth_l1_loss(
-            safe_norm(target_velocity(p, target, max_speed) - v), torch.zeros_like(p[:, 0]), reduction="none"
-        ),
+        "velocity": -F.smooth_l1_loss(safe_norm(desired - v), torch.zeros_like(p[:, 0]), reduction="none"),
         "position": torch.exp(-safe_norm(p - target)),
         "height": torch.exp(-(p[:, 2] - target[:, 2]).abs()),
         "jerk": -((command - previous_thrust) ** 2).sum(-1),
-        "progress": (v * (target - p)).sum(-1) / safe_norm(target - p),
+        "progress": progress,
     }
     terms["approach"], terms["avoid"] = approach_avoid(p, v, scene)
     total = terms["survival"] + sum(getattr(weights, name) * terms[name] for name in REWARD_TERMS[1:])

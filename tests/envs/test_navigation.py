@@ -686,6 +686,31 @@ def test_progress_term_sums_to_the_distance_covered_toward_the_target():
     assert (weighted - plain).item() == pytest.approx(0.5 * terms["progress"].item())
 
 
+@pytest.mark.parametrize(
+    ("offset", "velocity", "expected"),
+    [
+        ((10.0, 0.0, 0.0), (9.0, 0.0, 0.0), 3.0),  # far: capped at v_max = 3
+        ((10.0, 0.0, 0.0), (2.0, 1.0, 0.0), 2.0),  # slower than v_max: unchanged
+        ((1.0, 0.0, 0.0), (4.0, 0.0, 0.0), 1.0),  # 1 m away: |v_tar| = 1 m/s
+        ((0.0, 6.0, 8.0), (-3.0, 0.0, 0.0), 0.0),  # sideways: no progress, nothing to cap
+        ((5.0, 0.0, 0.0), (-4.0, 0.0, 0.0), -4.0),  # flying away: the full negative rate
+    ],
+)
+def test_capped_progress_pays_at_most_the_target_speed(offset, velocity, expected):
+    scene = sphere_scene([], [], (0.0, 0.0, 1.0), 1)
+    p = torch.tensor([[0.0, 0.0, 1.0]], dtype=F64) - torch.tensor([offset], dtype=F64)
+    hover = torch.tensor([[0.0, 0.0, 9.81]], dtype=F64)
+    state = QuadState(p, torch.tensor([velocity], dtype=F64), hover, torch.tensor([[1.0, 0.0]], dtype=F64))
+    no = torch.zeros(1, dtype=torch.bool)
+    v_max = torch.tensor([3.0], dtype=F64)
+    _, capped = navigation_reward(state, hover, hover, no, no, scene, v_max, RewardConfig(progress_capped=True))
+    _, plain = navigation_reward(state, hover, hover, no, no, scene, v_max, RewardConfig())
+    assert capped["progress"].item() == pytest.approx(expected, abs=1e-9)
+    assert plain["progress"].item() == pytest.approx(
+        float(torch.tensor(offset) @ torch.tensor(velocity)) / float(torch.tensor(offset).norm())
+    )
+
+
 @pytest.mark.skipif(torch.cuda.is_available(), reason="the error is for machines without CUDA")
 def test_asking_for_cuda_without_a_gpu_names_the_field():
     with pytest.raises(ConfigError, match=r"env.device='cuda': no CUDA device is available"):
