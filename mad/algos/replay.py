@@ -82,14 +82,12 @@ class Replay:
     def size(self) -> int:
         return int(self.count.clamp(max=self.length).sum())
 
-    def add(self, entry: dict[str, Tensor], envs: Tensor | None = None, where: Tensor | None = None) -> None:
-        """Append one entry per env of ``envs`` (all envs if None; maps as bool [n, V], depth in metres), or, with
-        ``where`` [n_envs] bool and entries for every env, to the envs it marks only: fixed shapes (the other envs'
-        next slots are rewritten with what they hold)."""
-        envs = torch.arange(self.n_envs, device=self.device) if envs is None else envs
-        if envs.numel() == 0:
-            return
-        slot = self.position[envs]
+    def add(self, entry: dict[str, Tensor], where: Tensor | None = None) -> None:
+        """Append one entry per env (entries [n_envs, ...]; maps as bool [n, V], depth in metres), or, with
+        ``where`` [n_envs] bool, to the envs it marks only: fixed shapes (the other envs' next slots are rewritten
+        with what they hold)."""
+        envs = torch.arange(self.n_envs, device=self.device)
+        slot = self.position
         for key, value in entry.items():
             if key in self.map_keys:
                 value = pack(value)
@@ -98,8 +96,8 @@ class Replay:
                 value = torch.where(where.view(-1, *[1] * (value.dim() - 1)), value, self.data[key][envs, slot])
             self.data[key][envs, slot] = value
         step = 1 if where is None else where.long()
-        self.position[envs] = (slot + step) % self.length
-        self.count[envs] += step
+        self.position.copy_((slot + step) % self.length)
+        self.count += step
 
     def sample(
         self,

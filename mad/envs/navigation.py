@@ -44,6 +44,8 @@ from mad.sim.visibility_history import make_history, restart_where
 PROPRIOCEPTION_DIM = 9
 PRIVILEGED_HEIGHT = 13  # index of the height above the ground in the privileged state
 SUCCESS_RULES = ("arrival", "hold")
+# per-env episode buffers that restart at 0 (the running minimum min_clearance restarts at inf)
+EPISODE_SUMS = ("episode_step", "episode_return", "path_length", "arrival_step", "peak_speed", "speed_sum")
 REWARD_TERMS = (
     "survival", "collision", "velocity", "position", "height", "approach", "avoid", "jerk", "exit", "progress",
 )  # fmt: skip
@@ -296,10 +298,10 @@ class NavigationEnv:
         self.generator = torch.Generator(device=self.device).manual_seed(cfg.seed)
         auto = self.device.type == "cuda" and not cfg.reference_maps
         self.sync_free = auto if cfg.sync_free is None else cfg.sync_free
-        camera, grid = (cfg.camera, cfg.grid) if cfg.render_depth else (None, None)
-        self.camera = Camera(camera, self.device, compile=cfg.compile, sync_free=self.sync_free) if camera else None
+        kernels = {"compile": cfg.compile, "sync_free": self.sync_free}
+        self.camera = Camera(cfg.camera, self.device, **kernels) if cfg.render_depth else None
         self.profile: dict[str, float] | None = None  # set to {} to accumulate seconds per phase
-        self.grid = Grid(grid, self.device, compile=cfg.compile, sync_free=self.sync_free) if cfg.grid_maps else None
+        self.grid = Grid(cfg.grid, self.device, **kernels) if cfg.grid_maps else None
         self.visibility = make_history(self.grid, self.n_envs) if self.grid is not None else None
         self.fusion = HitFusion(self.grid, self.n_envs) if cfg.reference_maps else None
         compiled = torch.compile if cfg.compile else (lambda fn: fn)
@@ -532,7 +534,7 @@ class NavigationEnv:
         self.mount = tensors.where(done, spec.mount, self.mount)
         self.max_speed = tensors.where(done, spec.max_speed, self.max_speed)
         self.state = self.state.where(done, fresh)
-        for name in ("episode_step", "episode_return", "path_length", "arrival_step", "peak_speed", "speed_sum"):
+        for name in EPISODE_SUMS:
             setattr(self, name, torch.where(done, 0, getattr(self, name)))
         self.min_clearance = torch.where(done, torch.inf, self.min_clearance)
         return obs
@@ -587,10 +589,8 @@ class NavigationEnv:
         mask = torch.zeros(self.n_envs, dtype=torch.bool, device=self.device)
         mask[ids] = True
         self.state = self.state.where(mask, state)  # keeps the graph of the envs that go on
-        for buffer in (
-            self.episode_step, self.episode_return, self.path_length, self.arrival_step, self.peak_speed, self.speed_sum
-        ):  # fmt: skip
-            buffer[ids] = 0
+        for name in EPISODE_SUMS:
+            getattr(self, name)[ids] = 0
         self.min_clearance[ids] = torch.inf
 
     def _observe(

@@ -81,7 +81,7 @@ def test_partial_adds_and_windows_inside_episodes():
     replay.add(_entry(3, 0, torch.ones(3, dtype=torch.bool)))
     for step in range(1, 9):
         replay.add(_entry(3, step, torch.zeros(3, dtype=torch.bool)))
-    replay.add(_entry(1, 9, torch.ones(1, dtype=torch.bool)), torch.tensor([1]))  # env 1 starts a new episode
+    replay.add(_entry(3, 9, torch.ones(3, dtype=torch.bool)), torch.tensor([False, True, False]))  # env 1 starts anew
     assert replay.count.tolist() == [9, 10, 9]
     windows = replay.windows(4, stride=2)
     inside = ~windows["is_first"][:, 1:].any(1)
@@ -109,7 +109,7 @@ def test_sequences_are_every_env_in_order_and_refuse_a_wrapped_replay():
     replay = _replay(capacity=30, n_envs=3)
     for step in range(6):
         replay.add(_entry(3, step, torch.full((3,), step == 0)))
-    replay.add(_entry(1, 6, torch.zeros(1, dtype=torch.bool)), torch.tensor([2]))  # env 2 one entry ahead
+    replay.add(_entry(3, 6, torch.zeros(3, dtype=torch.bool)), torch.tensor([False, False, True]))  # env 2 ahead
     sequences = replay.sequences()
     assert sequences["reward"].shape == (3, 6)  # cut to the shortest env
     assert torch.equal(sequences["reward"], torch.arange(6.0).expand(3, 6))
