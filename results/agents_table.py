@@ -47,7 +47,7 @@ ROWS = [  # folder, note shown beside it (the README's order)
     (
         "mad-dreamer-cpu-walls-curriculum-s0",
         "the same with visible side walls in training (evaluated without them); its 60-minute checkpoint, "
-        "`pretrained/mad-dreamer-cpu.pt`; latent mode; sampled",
+        "shipped until the 120-minute run below; latent mode; sampled",
     ),
     (
         "dreamer-cpu-walls-curriculum-s0",
@@ -65,7 +65,11 @@ ROWS = [  # folder, note shown beside it (the README's order)
         "mad-dreamer-cpu-walls-curriculum50-n64-s1",
         "the same with 64 envs (4x the env steps per update); its 60-minute checkpoint; latent mode; sampled",
     ),
-    ("mad-dreamer-cpu-walls-curriculum50-n64-s1-120min", "that run resumed to 120 minutes; latent mode; sampled"),
+    (
+        "mad-dreamer-cpu-walls-curriculum50-n64-s1-120min",
+        "that run resumed to 120 minutes, `pretrained/mad-dreamer-cpu.pt` (its float16 copy: 31 / 25 %, 66 / 66 %); "
+        "latent mode; sampled",
+    ),
     ("mad-dreamer-cpu-walls-curriculum50-n64-s0", "the 64-env recipe, seed 0, 60 minutes; latent mode; sampled"),
 ]
 OUTCOMES = ("success_rate", "collision_rate", "out_of_arena_rate", "time_out_rate")

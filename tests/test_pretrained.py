@@ -11,20 +11,28 @@ import torch
 
 from mad.algos.checkpoints import load_agent, load_world_model
 from mad.config import ConfigError
+from mad.envs.curriculum import CurriculumConfig
 from mad.envs.evaluation import evaluate_policy
 
 PRETRAINED = Path(__file__).resolve().parents[1] / "pretrained" / "mad-dreamer-cpu.pt"
 
 
-def test_shipped_agent_loads_with_weights_only_and_flies():
+def test_shipped_agent_loads_with_weights_only_and_reaches_forest_targets():
+    """``pretrained/mad-dreamer-cpu.pt``: a slim MAD-Dreamer (grid-reconstructing world model) that the safe loader
+    reads and that, on sampled latents, reaches the target through held-out forest-20 scenes at 5 m/s in some of 4
+    episodes (66 % of 64), with the evaluation's settings (no side margin, no walls, no curriculum)."""
     payload = torch.load(PRETRAINED, map_location="cpu", weights_only=True)
     assert payload["kind"] == "dreamer" and payload["slim"]
     assert PRETRAINED.stat().st_size < 10 * 2**20
     model, cfg = load_world_model(PRETRAINED)
     assert model.cfg.target == "grids"
-    policy, cfg = load_agent(PRETRAINED)
-    scores = evaluate_policy(dataclasses.replace(cfg.env, seed=5), policy, episodes=2)
-    assert scores["episodes"] == 2
+    policy, cfg = load_agent(PRETRAINED, latent="sample")
+    scene = dataclasses.replace(cfg.env.scene, kind="forest", sparsity=20.0, side_margin=0.0, side_walls=False)
+    env = dataclasses.replace(
+        cfg.env, scene=scene, max_speed=(5.0, 5.0), seed=12345, grid_maps=False, curriculum=CurriculumConfig()
+    )
+    scores = evaluate_policy(env, policy, episodes=4)
+    assert scores["episodes"] == 4 and scores["success_rate"] >= 0.5
 
 
 def test_shipped_agent_evaluates_on_sampled_latents_reproducibly():
