@@ -63,7 +63,7 @@ ROWS = [  # folder, note shown beside it (the README's order)
     ),
     (
         "mad-dreamer-cpu-walls-curriculum50-n64-s1",
-        "the same with 64 envs (4x the env steps per update); its 60-minute checkpoint; latent mode; sampled",
+        "the same with 64 envs (4x the parallel episodes, the same env steps per update); its 60-minute checkpoint; latent mode; sampled",
     ),
     (
         "mad-dreamer-cpu-walls-curriculum50-n64-s1-120min",
