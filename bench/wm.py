@@ -1,11 +1,15 @@
 """World-model update throughput: sequence entries (B x T) per second of forward + backward + optimiser step.
 
     python bench/wm.py --preset cpu paper [--batch 16 --length 64] [--repeats 5] [--compile] [key=value ...]
+    python bench/wm.py --agent mad-dreamer --preset cpu [key=value ...]
 
 Prints one JSON line per preset: parameter counts, the grid head's kind and forward MFLOPs per entry (FLOP
 counter; for accuracy-per-FLOP comparisons run with ``model.grid_head=dense`` or ``conv``), the median update time
-and entries/s, and where the time goes (encoders, the sequential RSSM filter, heads + loss, backward, optimiser
-step; each timed on its own, forward parts under no_grad). Inputs are random tensors of the right shapes
+and entries/s, the update's arithmetic (GFLOP of forward + backward, FLOP counter), and where the time goes
+(encoders, the sequential RSSM filter, heads + loss, backward, optimiser step; each timed on its own, forward parts
+under no_grad). ``--agent mad-dreamer|dreamer`` takes the model from that learner's preset instead of ``wm/`` and
+also times and counts its imagination actor-critic update (``agent.starts`` rollouts of ``agent.horizon`` steps
+from the batch's posteriors), the two parts of one Dreamer update. Inputs are random tensors of the right shapes
 (throughput does not depend on their values). For scale: DiffAero's DreamerV3 at its default size takes about
 9.7 s per iteration on this machine kind (one 1024 x 64 model update plus a 1024 x 16 imagination update).
 """
@@ -24,8 +28,11 @@ import torch
 # isort: on
 from torch.utils.flop_counter import FlopCounterMode
 
-from mad.algos.world_model_trainer import WorldModelTrainConfig
+from mad.algos.dreamer import ActorCritic
+from mad.algos.dreamer_trainer import DreamerTrainConfig
+from mad.algos.world_model_trainer import WorldModelTrainConfig, env_spaces
 from mad.config import load_config
+from mad.models.rssm import State, index
 from mad.models.world_model import Spaces, WorldModel
 
 
@@ -55,11 +62,40 @@ def timed(call, repeats: int) -> float:
     return statistics.median(times)
 
 
+def gflop(call) -> float:
+    """Forward + backward GFLOP of one ``call`` (FLOP counter: matrix products and convolutions)."""
+    with FlopCounterMode(display=False) as counter:
+        call()
+    return round(counter.get_total_flops() / 1e9, 3)
+
+
+def agent_bench(cfg: DreamerTrainConfig, model: WorldModel, posterior: State, args: argparse.Namespace) -> dict:
+    """Time and count one imagination actor-critic update from ``agent.starts`` random posteriors of the batch
+    (at least ``agent.context - 1`` entries into their row, as ``agent.starts_from=batch`` picks them)."""
+    agent = ActorCritic(cfg.agent, model.rssm.feature_size, model.spaces.actions).to(args.device)
+    generator = torch.Generator().manual_seed(0)
+    batch, length = posterior.deter.shape[:2]
+    rows = torch.randint(0, batch, (cfg.agent.starts,), generator=generator)
+    steps = torch.randint(min(cfg.agent.context - 1, length - 1), length, (cfg.agent.starts,), generator=generator)
+    start = index(posterior.detach(), (rows.to(args.device), steps.to(args.device)))
+    return {
+        "starts": cfg.agent.starts,
+        "horizon": cfg.agent.horizon,
+        "actor_gradient": cfg.agent.actor_gradient,
+        "update_s": round(timed(lambda: agent.update(model, start), args.repeats), 4),
+        "update_gflop": gflop(lambda: agent.update(model, start)),
+    }
+
+
 def bench(preset: str, args: argparse.Namespace) -> dict:
-    cfg = load_config(WorldModelTrainConfig, f"wm/{preset}", [f"env.device={args.device}", *args.overrides])
+    overrides = [f"env.device={args.device}", *args.overrides]
+    if args.agent:
+        cfg = load_config(DreamerTrainConfig, f"{args.agent}/{preset}", overrides)
+    else:
+        cfg = load_config(WorldModelTrainConfig, f"wm/{preset}", overrides)
     batch_size = args.batch or cfg.batch_size
     length = args.length or cfg.sequence_length
-    spaces = Spaces()
+    spaces = env_spaces(cfg.env) if args.agent else Spaces()
     model = WorldModel(cfg.model, spaces).to(args.device)
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.model.lr, eps=cfg.model.eps)
     batch = random_batch(spaces, batch_size, length, args.device)
@@ -73,9 +109,12 @@ def bench(preset: str, args: argparse.Namespace) -> dict:
         optimizer.step()
 
     total = timed(update, args.repeats)
-    with torch.no_grad(), FlopCounterMode(display=False) as counter:
-        model.grid_head(torch.zeros(1, model.rssm.feature_size, device=args.device))
-    grid_head_mflops = counter.get_total_flops() / 1e6 if model.grid_head is not None else 0.0
+    update_gflop = gflop(update)
+    grid_head_mflops = 0.0
+    if model.grid_head is not None:
+        with torch.no_grad(), FlopCounterMode(display=False) as counter:
+            model.grid_head(torch.zeros(1, model.rssm.feature_size, device=args.device))
+        grid_head_mflops = counter.get_total_flops() / 1e6
     with torch.no_grad():
         embed = model.encode(batch["depth"], batch["proprioception"])
         encode_s = timed(lambda: model.encode(batch["depth"], batch["proprioception"]), args.repeats)
@@ -84,9 +123,9 @@ def bench(preset: str, args: argparse.Namespace) -> dict:
     loss, _, _ = model.loss(batch)
     backward_s = timed(lambda: loss.backward(retain_graph=True), args.repeats)
     step_s = timed(optimizer.step, args.repeats)
-    return {
+    result = {
         "bench": "wm",
-        "preset": preset,
+        "preset": f"{args.agent}/{preset}" if args.agent else preset,
         "device": args.device,
         "threads": torch.get_num_threads(),
         "compile": args.compile,
@@ -96,6 +135,7 @@ def bench(preset: str, args: argparse.Namespace) -> dict:
         "grid_head": cfg.model.grid_head,
         "grid_head_mflops_per_entry": round(grid_head_mflops, 3),
         "update_s": round(total, 4),
+        "update_gflop": update_gflop,
         "entries_per_s": round(batch_size * length / total, 1),
         "split_s": {
             "encoders": round(encode_s, 4),
@@ -105,6 +145,10 @@ def bench(preset: str, args: argparse.Namespace) -> dict:
             "optimizer_step": round(step_s, 4),
         },
     }
+    if args.agent:
+        _, _, posterior = model.loss(batch)
+        result["agent"] = agent_bench(cfg, model, posterior, args)
+    return result
 
 
 if __name__ == "__main__":
@@ -115,6 +159,9 @@ if __name__ == "__main__":
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--compile", action="store_true", help="torch.compile the loss (forward) function")
+    parser.add_argument(
+        "--agent", choices=("mad-dreamer", "dreamer"), help="the model of this learner's preset, and its actor-critic"
+    )
     parser.add_argument(
         "overrides", nargs="*", metavar="key=value", help="config overrides, e.g. model.grid_head=dense"
     )
