@@ -26,7 +26,6 @@ from mad.envs.policies import POLICIES, Policy, make_policy
 from mad.models.reconstruction import steps_into_episode
 from mad.models.rssm import State, index
 from mad.models.world_model import OBSERVE_KEYS, WorldModel
-from mad.utils.checkpoint import load_checkpoint
 
 
 @dataclass
@@ -134,9 +133,8 @@ class DreamerTrainer(WorldModelTrainer):
             "validation": self.validator.state_dict(),
         }
 
-    def _load(self, path: Path) -> None:
-        super()._load(path)
-        payload = load_checkpoint(path, self.env.device)
+    def _load(self, payload: dict, path: Path) -> None:
+        super()._load(payload, path)
         self.agent.load_state_dict(payload["agent"])
         self.agent.load_optimizer_state(payload["agent_optimizer"])
         if "validation" in payload:  # checkpoints from before validation flights have none

@@ -18,7 +18,6 @@ from mad.algos.run import load_replay, save_replay
 from mad.algos.shac_trainer import SHACTrainConfig, SHACTrainer
 from mad.config import ConfigError
 from mad.envs.navigation import NavigationConfig
-from mad.utils.checkpoint import load_checkpoint
 
 
 def _check_mad(cfg) -> None:
@@ -99,10 +98,9 @@ class MADPerception:
             save_replay(self.run_dir, self.world, self.mad.replay)
         return super().save()
 
-    def _load(self, path: Path) -> None:
-        payload = load_checkpoint(path, self.env.device)
+    def _load(self, payload: dict, path: Path) -> None:
         self.mad.load_state_dict(payload["mad"])  # (before the local state: it may hold an older run's generator)
-        super()._load(path)
+        super()._load(payload, path)
         if self.mad.trainable:
             load_replay(self.run_dir, self.world, self.mad.replay, self.env.device)
 

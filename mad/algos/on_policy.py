@@ -77,7 +77,7 @@ class OnPolicyTrainer:
         self.world.diverge_rng(cfg.seed)  # (the ranks sample their own noise)
         self.env_steps, self.updates, self.train_seconds = 0, 0, 0.0
         if resume:
-            self._load(checkpoint_path)
+            self._load(load_checkpoint(checkpoint_path, self.env.device, resumable=True), checkpoint_path)
         self.obs = self.env.reset()
         self.after_reset(self.obs)
         self.stats = EpisodeStats()
@@ -141,8 +141,8 @@ class OnPolicyTrainer:
         """Write the checkpoint (rank 0, with every rank's :meth:`local_state`); every rank calls this."""
         return save_run_checkpoint(self.run_dir, self.world, self.payload, self.local_state())
 
-    def _load(self, path: Path) -> None:
-        payload = load_checkpoint(path, self.env.device, resumable=True)
+    def _load(self, payload: dict, path: Path) -> None:
+        """Restore the run from its checkpoint ``payload`` (read once from ``path``, named in errors)."""
         for name, module in self.modules().items():
             module.load_state_dict(payload[name])
         for name, optimizer in self.optimizers().items():

@@ -243,7 +243,7 @@ class WorldModelTrainer:
         self.updates = 0
         self.train_seconds = 0.0  # wall time spent in train() over this run and the runs it resumed
         if resume:
-            self._load(checkpoint_path)
+            self._load(load_checkpoint(checkpoint_path, self.env.device, resumable=True), checkpoint_path)
         policy_seed = world.seed(cfg.seed + 1 + self.updates)  # a resumed run does not replay the same noise
         self.collector = Collector(self.env, self.replay, self.behaviour_policy(policy_seed))
         self.eval_batch = evaluation_set(cfg) if world.main else None
@@ -298,8 +298,8 @@ class WorldModelTrainer:
             save_replay(self.run_dir, self.world, self.replay)
         return save_run_checkpoint(self.run_dir, self.world, self.payload, self.local_state())
 
-    def _load(self, path: Path) -> None:
-        payload = load_checkpoint(path, self.env.device, resumable=True)
+    def _load(self, payload: dict, path: Path) -> None:
+        """Restore the run from its checkpoint ``payload`` (read once from ``path``, named in errors)."""
         self.model.load_state_dict(payload["model"])
         self.optimizer.load_state_dict(payload["optimizer"])
         self.env_steps, self.updates = int(payload["env_steps"]), int(payload["updates"])
