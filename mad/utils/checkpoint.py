@@ -11,6 +11,17 @@ import torch
 
 from mad.utils.io import atomic_write
 
+REPOSITORY = Path(__file__).resolve().parents[2]  # where pretrained/ lies in a source checkout
+
+
+def checkpoint_path(path: str | os.PathLike) -> Path:
+    """``path`` as given, or, where it is relative and absent from the working directory, the same path under the
+    repository root: presets name the shipped checkpoints as ``pretrained/NAME.pt`` and work from any directory."""
+    path = Path(path)
+    if not path.is_file() and not path.is_absolute() and (REPOSITORY / path).is_file():
+        return REPOSITORY / path
+    return path
+
 
 def save_checkpoint(path: str | os.PathLike, payload: dict[str, Any]) -> Path:
     """Write ``payload`` (state dicts, tensors, numbers, strings, nested dicts / lists) atomically."""
@@ -24,9 +35,9 @@ def load_checkpoint(
 ) -> dict[str, Any]:
     """Read a checkpoint written by :func:`save_checkpoint`; clear errors for a missing or unreadable file, and
     for a slim one (:func:`slim_checkpoint`) where ``resumable`` training state is needed."""
-    path = Path(path)
+    path = checkpoint_path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"checkpoint {str(path)!r} not found")
+        raise FileNotFoundError(f"checkpoint {str(path)!r} not found (nor under the repository root {REPOSITORY})")
     try:
         payload = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as error:

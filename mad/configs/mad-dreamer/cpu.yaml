@@ -2,6 +2,24 @@
 # Departs from the paper's recipe (paper.yaml keeps it) where 2 cores showed the paper's settings do not learn in an
 # hour; each change is measured in docs/agents.md.
 extends: wm/cpu
+# Task and reward (issue 23, docs/agents.md "Curriculum and progress reward"): 64 envs for 4x the parallel episodes
+# (the same env steps per update), the cluttered scene without its side margin, walled so that leaving sideways ends
+# the episode, a capped progress reward toward the target and a success-driven obstacle-density curriculum.
+env:
+  n_envs: 64
+  scene:
+    side_margin: 0.0
+    side_walls: true
+  reward:
+    exit: 5.0
+    progress: 0.1
+    progress_capped: true
+  curriculum:
+    enabled: true
+    raise_above: 0.5
+    lower_below: 0.1
+# Fine-tune the shipped world model trained on target-reaching flights instead of starting from scratch.
+init_from: pretrained/mad-wm-cpu-target.pt
 model:
   # Loss balance as DreamerV3's on depth (dreamer/cpu): in 60-minute cpu runs the grid terms summed ~1,000 nats per
   # entry against ~8 for the depth term, the weighted sensory term and the KL ~4-8. At grid weight 1 imagination
