@@ -63,7 +63,8 @@ ROWS = [  # folder, note shown beside it (the README's order)
     ),
     (
         "mad-dreamer-cpu-walls-curriculum50-n64-s1",
-        "the same with 64 envs (4x the parallel episodes, the same env steps per update); its 60-minute checkpoint; latent mode; sampled",
+        "the same with 64 envs (4x the parallel episodes, the same env steps per update); its 60-minute "
+        "checkpoint; latent mode; sampled",
     ),
     (
         "mad-dreamer-cpu-walls-curriculum50-n64-s1-120min",
@@ -71,6 +72,12 @@ ROWS = [  # folder, note shown beside it (the README's order)
         "latent mode; sampled",
     ),
     ("mad-dreamer-cpu-walls-curriculum50-n64-s0", "the 64-env recipe, seed 0, 60 minutes; latent mode; sampled"),
+    (
+        "mad-dreamer-cpu-walls-capped-n64-s0",
+        "the 64-env recipe with the progress reward capped at the target speed: the `cpu` preset's default run, "
+        "60 minutes; latent mode; sampled",
+    ),
+    ("mad-dreamer-cpu-walls-capped-n64-s1", "the same, seed 1; latent mode; sampled"),
 ]
 OUTCOMES = ("success_rate", "collision_rate", "out_of_arena_rate", "time_out_rate")
 
