@@ -79,6 +79,11 @@ ROWS = [  # folder, note shown beside it (the README's order)
     ),
     ("mad-dreamer-cpu-walls-capped-n64-s1", "the same, seed 1; latent mode; sampled"),
     ("mad-dreamer-cpu-walls-capped-n64-s0-120min", "seed 0 resumed to 120 minutes: collapsed; latent mode; sampled"),
+    (
+        "mad-dreamer-cpu-walls-capped-n64-s1-validation",
+        "seed 1 with validation flights, stopped after its collapse; `best.pt` (150 k env steps, 1,307 updates); "
+        "latent mode; sampled",
+    ),
 ]
 OUTCOMES = ("success_rate", "collision_rate", "out_of_arena_rate", "time_out_rate")
 
