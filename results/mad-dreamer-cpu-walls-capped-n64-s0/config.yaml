@@ -164,7 +164,7 @@ eval_steps: 150
 context: 4
 horizon: 16
 checkpoint_minutes: 10.0
-time_limit_minutes: 120.0
+time_limit_minutes: 60.0
 log_every: 50
 save_replay: true
 tensorboard: true
