@@ -29,10 +29,10 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 from mad.algos.dreamer import ActorCritic
-from mad.algos.dreamer_trainer import DreamerTrainConfig
+from mad.algos.dreamer_trainer import DreamerTrainConfig, batch_starts
 from mad.algos.world_model_trainer import WorldModelTrainConfig, env_spaces
 from mad.config import load_config
-from mad.models.rssm import State, index
+from mad.models.rssm import State
 from mad.models.world_model import Spaces, WorldModel
 
 
@@ -69,15 +69,14 @@ def gflop(call) -> float:
     return round(counter.get_total_flops() / 1e9, 3)
 
 
-def agent_bench(cfg: DreamerTrainConfig, model: WorldModel, posterior: State, args: argparse.Namespace) -> dict:
-    """Time and count one imagination actor-critic update from ``agent.starts`` random posteriors of the batch
-    (at least ``agent.context - 1`` entries into their row, as ``agent.starts_from=batch`` picks them)."""
+def agent_bench(
+    cfg: DreamerTrainConfig, model: WorldModel, posterior: State, is_first: torch.Tensor, args: argparse.Namespace
+) -> dict:
+    """Time and count one imagination actor-critic update from ``agent.starts`` posteriors of the batch, picked
+    as ``agent.starts_from=batch`` picks them."""
     agent = ActorCritic(cfg.agent, model.rssm.feature_size, model.spaces.actions).to(args.device)
     generator = torch.Generator().manual_seed(0)
-    batch, length = posterior.deter.shape[:2]
-    rows = torch.randint(0, batch, (cfg.agent.starts,), generator=generator)
-    steps = torch.randint(min(cfg.agent.context - 1, length - 1), length, (cfg.agent.starts,), generator=generator)
-    start = index(posterior.detach(), (rows.to(args.device), steps.to(args.device)))
+    start = batch_starts(posterior.detach(), is_first, cfg.agent.context, cfg.agent.starts, generator)
     return {
         "starts": cfg.agent.starts,
         "horizon": cfg.agent.horizon,
@@ -147,7 +146,7 @@ def bench(preset: str, args: argparse.Namespace) -> dict:
     }
     if args.agent:
         _, _, posterior = model.loss(batch)
-        result["agent"] = agent_bench(cfg, model, posterior, args)
+        result["agent"] = agent_bench(cfg, model, posterior, batch["is_first"], args)
     return result
 
 

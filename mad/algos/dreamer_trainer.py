@@ -28,6 +28,15 @@ from mad.models.rssm import State, index
 from mad.models.world_model import OBSERVE_KEYS, WorldModel
 
 
+def batch_starts(posterior: State, is_first: Tensor, context: int, starts: int, generator: torch.Generator) -> State:
+    """Up to ``starts`` distinct posteriors of a world-model batch (``posterior`` and ``is_first`` [B, T]) at least
+    ``context - 1`` entries into their episode (a row's first entry counts as an episode start): the imagination
+    starts of ``agent.starts_from=batch``."""
+    rows, steps = (steps_into_episode(is_first) >= context - 1).nonzero(as_tuple=True)
+    pick = torch.randperm(rows.numel(), generator=generator)[:starts].to(rows.device)
+    return index(posterior, (rows[pick], steps[pick]))
+
+
 @dataclass
 class DreamerTrainConfig(WorldModelTrainConfig):
     agent: ActorCriticConfig = field(default_factory=ActorCriticConfig)
@@ -117,9 +126,7 @@ class DreamerTrainer(WorldModelTrainer):
         imagines its share of ``agent.starts``."""
         agent = self.cfg.agent
         if agent.starts_from == "batch":
-            rows, steps = (steps_into_episode(batch["is_first"]) >= agent.context - 1).nonzero(as_tuple=True)
-            pick = torch.randperm(rows.numel(), generator=self.generator)[: self.starts].to(rows.device)
-            return index(posterior, (rows[pick], steps[pick]))
+            return batch_starts(posterior, batch["is_first"], agent.context, self.starts, self.generator)
         windows = self.replay.sample(self.starts, agent.context, self.generator, keys=OBSERVE_KEYS)
         with torch.no_grad():
             filtered, _ = self.model.observe(windows)
