@@ -84,6 +84,20 @@ ROWS = [  # folder, note shown beside it (the README's order)
         "seed 1 with validation flights, stopped after its collapse; `best.pt` (150 k env steps, 1,307 updates); "
         "latent mode; sampled",
     ),
+    (
+        "mad-dreamer-cpu-hold-s0",
+        "the capped-progress recipe trained under `env.success_rule=hold`, stopped at 37 minutes; latent mode; sampled",
+    ),
+    ("mad-dreamer-cpu-hold-s1", "the same, seed 1; latent mode; sampled"),
+    (
+        "mad-dreamer-cpu-small-batch-s0",
+        "48 imagination starts, 16-sequence batches, validation flights: the `cpu` preset's default run since, "
+        "60 minutes; `best.pt` (274 k env steps, 3,100 updates); latent mode; sampled",
+    ),
+    (
+        "mad-dreamer-cpu-small-batch-s1",
+        "the same, seed 1; `best.pt` (250 k env steps, 2,850 updates); latent mode; sampled",
+    ),
 ]
 OUTCOMES = ("success_rate", "collision_rate", "out_of_arena_rate", "time_out_rate")
 

@@ -35,7 +35,10 @@ model:
 agent:
   units: 256
   layers: 2
-  starts: 256
+  # Speed (issue 23, target 4): 48 imagination starts, not 256, with the 16-sequence batches below; 2.4x the
+  # updates per second on 2 cores (bench/wm.py), and in the default hour on both seeds the first arrivals came
+  # earlier (minutes 9-11 against 15) and the best agents arrived more often held out (docs/agents.md).
+  starts: 48
   horizon: 16
   actor_lr: 0.0001
   critic_lr: 0.0001
@@ -50,6 +53,13 @@ agent:
   precision: auto
 # A prefill that flies about instead of hovering, the world model trained alone on it first, and a quarter of each
 # batch ending in a crash so that the continuation head sees them.
+# 16 world-model sequences per batch instead of wm/cpu's 24 (same length and replay ratio: more, smaller updates).
+batch_size: 16
+# Validation flights every 25 k env steps keep the best agent in best.pt: both seeds of this recipe peak (minutes
+# 25-30) and then collapse as the curriculum raises the density.
+validation:
+  every: 25000
+  episodes: 32
 prefill_behaviour: wander
 pretrain_updates: 300
 replay:
