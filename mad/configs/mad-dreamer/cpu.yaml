@@ -35,9 +35,10 @@ model:
 agent:
   units: 256
   layers: 2
-  # Speed (issue 23, target 4): 48 imagination starts, not 256, with the 16-sequence batches below; 2.4x the
-  # updates per second on 2 cores (bench/wm.py), and in the default hour on both seeds the first arrivals came
-  # earlier (minutes 9-11 against 15) and the best agents arrived more often held out (docs/agents.md).
+  # Speed (issue 23, target 4): 48 imagination starts, not 256, with the 16-sequence batches below: one update
+  # 0.41 s instead of 0.97 (bench/wm.py, one thread; 2.66x the updates/s of 794b37c in bench/train.py), and in the
+  # default hour on both seeds the first arrivals came earlier (minutes 9-11 against 15) and the best agents
+  # arrived more often held out (docs/agents.md, docs/benchmarks.md).
   starts: 48
   horizon: 16
   actor_lr: 0.0001
