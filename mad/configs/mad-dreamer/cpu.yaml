@@ -52,8 +52,6 @@ agent:
   # fresh replay windows, and run the actor, critic and imagined rollouts under bfloat16 autocast where native.
   starts_from: batch
   precision: auto
-# A prefill that flies about instead of hovering, the world model trained alone on it first, and a quarter of each
-# batch ending in a crash so that the continuation head sees them.
 # 16 world-model sequences per batch instead of wm/cpu's 24 (same length and replay ratio: more, smaller updates).
 batch_size: 16
 # Validation flights every 25 k env steps keep the best agent in best.pt: both seeds of this recipe peak (minutes
@@ -61,6 +59,8 @@ batch_size: 16
 validation:
   every: 25000
   episodes: 32
+# A prefill that flies about instead of hovering, the world model trained alone on it first, and a quarter of each
+# batch ending in a crash so that the continuation head sees them.
 prefill_behaviour: wander
 pretrain_updates: 300
 replay:
