@@ -6,7 +6,9 @@ one evaluation and arrive at the next, docs/agents.md), so the last checkpoint i
 scenes (seed ``env.seed + VALIDATION_SEED_OFFSET``: neither the training scenes nor ``mad eval``'s held-out seed
 999 for the seeds in use) and keeps the best agent so far in ``best.pt``, ranked by success rate, then reward per
 step. ``mad eval RUN/best.pt`` scores it like any checkpoint; selecting on validation scenes and scoring on
-held-out ones keeps the test honest.
+held-out ones keeps the test honest. ``validation.side_walls`` flies the validation scenes with or without the
+visible side walls (default: as in training), so that a run trained between walls can select its agent on the
+open arena it is evaluated in.
 """
 
 from __future__ import annotations
@@ -16,7 +18,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from mad.config import check_range
+from mad.config import ConfigError, check_range
 from mad.envs.evaluation import evaluate_policy
 from mad.envs.navigation import NavigationConfig, NavigationEnv
 from mad.envs.policies import Policy
@@ -30,10 +32,13 @@ VALIDATION_SEED_OFFSET = 10_007
 class ValidationConfig:
     every: int = 0  # env steps between validation flights (0: none, and no best.pt)
     episodes: int = 16  # one per env
+    side_walls: bool | None = None  # the validation scenes' side walls; null: as in training
 
     def __post_init__(self) -> None:
         check_range("validation.every", self.every, 0, 1e12)
         check_range("validation.episodes", self.episodes, 1, 1 << 16)
+        if self.side_walls is not None and not isinstance(self.side_walls, bool):
+            raise ConfigError(f"validation.side_walls must be true, false or null, got {self.side_walls!r}")
 
 
 def rank(scores: dict[str, float]) -> tuple[float, float]:
@@ -47,8 +52,11 @@ class Validator:
 
     def __init__(self, cfg: ValidationConfig, env_cfg: NavigationConfig, run_dir: str | Path):
         self.cfg, self.run_dir = cfg, Path(run_dir)
+        scene = env_cfg.scene
+        if cfg.side_walls is not None:
+            scene = dataclasses.replace(scene, side_walls=cfg.side_walls)
         self.env_cfg = dataclasses.replace(
-            env_cfg, seed=env_cfg.seed + VALIDATION_SEED_OFFSET, grid_maps=False, differentiable=False
+            env_cfg, scene=scene, seed=env_cfg.seed + VALIDATION_SEED_OFFSET, grid_maps=False, differentiable=False
         )
         self.best: tuple[float, float] | None = None
         self.last_at = 0  # env steps of the last validation

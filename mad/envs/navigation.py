@@ -48,6 +48,7 @@ SUCCESS_RULES = ("arrival", "hold")
 EPISODE_SUMS = ("episode_step", "episode_return", "path_length", "arrival_step", "peak_speed", "speed_sum")
 REWARD_TERMS = (
     "survival", "collision", "velocity", "position", "height", "approach", "avoid", "jerk", "exit", "progress",
+    "arrival",
 )  # fmt: skip
 
 
@@ -80,6 +81,7 @@ class RewardConfig:
     exit: float = 0.0
     progress: float = 0.0
     progress_capped: bool = False  # the progress rate at most the target speed |v_tar| (see above)
+    arrival: float = 0.0
 
     def __post_init__(self) -> None:
         for name in REWARD_TERMS:
@@ -164,12 +166,14 @@ def navigation_reward(
     command: Tensor,
     collided: Tensor,
     outside: Tensor,
+    arrived: Tensor,
     scene: Scene,
     max_speed: Tensor,
     weights: RewardConfig,
 ) -> tuple[Tensor, dict[str, Tensor]]:
-    """Paper eq. (3)-(6), plus the exit and progress terms, for the transition that ended in ``state`` (``collided`` and
-    ``outside`` the arena [n] bool); returns (total [n], unweighted terms)."""
+    """Paper eq. (3)-(6), plus the exit, progress and arrival terms, for the transition that ended in ``state``
+    (``collided``, ``outside`` the arena, ``arrived`` at the target [n] bool); returns (total [n], unweighted
+    terms)."""
     p, v = state.position, state.velocity
     target = scene.target
     desired = target_velocity(p, target, max_speed)
@@ -185,6 +189,7 @@ def navigation_reward(
         "height": torch.exp(-(p[:, 2] - target[:, 2]).abs()),
         "jerk": -((command - previous_thrust) ** 2).sum(-1),
         "progress": progress,
+        "arrival": arrived.to(p.dtype),
     }
     terms["approach"], terms["avoid"] = approach_avoid(p, v, scene)
     total = terms["survival"] + sum(getattr(weights, name) * terms[name] for name in REWARD_TERMS[1:])
@@ -249,9 +254,11 @@ def transition(
     clearance = obstacle_clearance(state.position, scene)  # [n] to the nearest obstacle surface
     collided = torch.minimum(state.position[:, 2] - scene.ground_height, clearance) <= drone_radius
     outside = outside_arena(state.position, scene)
-    reward, terms = navigation_reward(state, previous.thrust, command, collided, outside, scene, max_speed, weights)
     distance = (state.position - scene.target).detach().norm(dim=-1)
     success = (distance <= success_radius) & ~collided
+    reward, terms = navigation_reward(
+        state, previous.thrust, command, collided, outside, success, scene, max_speed, weights
+    )
     return state, reward, terms, collided, outside, success, clearance.detach()
 
 

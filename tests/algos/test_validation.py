@@ -68,7 +68,15 @@ def test_validation_leaves_the_callers_random_streams_alone(tmp_path):
     assert torch.equal(after, torch.rand(3))
 
 
-@pytest.mark.parametrize("field, value", [("every", -1), ("episodes", 0)])
+def test_validation_scenes_take_the_side_walls_asked_for(tmp_path):
+    """Null keeps the training scene's walls; true / false put them in or take them out, and only them."""
+    walled = dataclasses.replace(ENV, scene=SceneConfig(n_obstacles=0, side_walls=True, side_margin=0.0))
+    for side_walls, expected in ((None, True), (False, False), (True, True)):
+        validator = Validator(ValidationConfig(every=1, side_walls=side_walls), walled, tmp_path)
+        assert validator.env_cfg.scene == dataclasses.replace(walled.scene, side_walls=expected)
+
+
+@pytest.mark.parametrize("field, value", [("every", -1), ("episodes", 0), ("side_walls", "off")])
 def test_bad_validation_config_names_the_field(field, value):
     with pytest.raises(ConfigError, match=f"validation.{field}"):
         ValidationConfig(**{field: value})

@@ -125,6 +125,7 @@ def reference_terms(p, v, prev, cmd, collided, target, vmax, spheres):
         "avoid": best[1],
         "exit": 0.0,  # every case lies inside the +-50 m arena
         "progress": _dot(v, _sub(target, p)) / _norm(_sub(target, p)),
+        "arrival": 0.0,  # the env decides arrival (test_arrival_pays_its_weight_on_the_step_that_reaches_the_target)
     }
 
 
@@ -153,7 +154,7 @@ def _batch():
 
 def test_reward_terms_match_hand_computation():
     state, prev, cmd, collided, vmax, scene = _batch()
-    total, terms = navigation_reward(state, prev, cmd, collided, INSIDE, scene, vmax, RewardConfig())
+    total, terms = navigation_reward(state, prev, cmd, collided, INSIDE, INSIDE, scene, vmax, RewardConfig())
     assert set(terms) == set(REWARD_TERMS)
     for i, case in enumerate(CASES):
         expected = reference_terms(*case[:5], TARGET, case[5], SPHERES)
@@ -167,7 +168,7 @@ def test_reward_hand_numbers_head_on():
     # Case 0 by hand: p_rel = (2.5, 0, 0), v = (2, 0, 0) all along p_rel: r_app = -2 e^-2.5, r_avoid = 0;
     # v_tar = 3 * (10, 1, 1) / |(10, 1, 1)|; sphere 1 is perpendicular to v (v . p_rel = 0): not approached.
     state, prev, cmd, collided, vmax, scene = _batch()
-    _, terms = navigation_reward(state, prev, cmd, collided, INSIDE, scene, vmax, RewardConfig())
+    _, terms = navigation_reward(state, prev, cmd, collided, INSIDE, INSIDE, scene, vmax, RewardConfig())
     assert terms["approach"][0].item() == pytest.approx(-2 * math.exp(-2.5))
     assert terms["avoid"][0].item() == pytest.approx(0.0, abs=1e-6)
     v_tar = [3 * x / math.sqrt(102) for x in (10, 1, 1)]
@@ -189,7 +190,7 @@ def test_reward_weights_are_applied():
     weights = RewardConfig(
         survival=0.7, collision=2.0, velocity=0.3, position=1.5, height=0.1, approach=2.0, avoid=0.9, jerk=0.01
     )
-    total, terms = navigation_reward(state, prev, cmd, collided, INSIDE, scene, vmax, weights)
+    total, terms = navigation_reward(state, prev, cmd, collided, INSIDE, INSIDE, scene, vmax, weights)
     expected = 0.7 + sum(getattr(weights, k) * terms[k] for k in PAPER_WEIGHTS)
     torch.testing.assert_close(total, expected)
     assert (terms["survival"] == 0.7).all()
@@ -209,10 +210,20 @@ def test_exit_term_marks_leaving_the_arena_without_a_collision():
     vmax = torch.full((n,), 3.0, dtype=F64)
     outside = outside_arena(position, scene)
     assert outside.tolist() == [False, True, True, True]
-    paper, terms = navigation_reward(state, state.thrust, state.thrust, collided, outside, scene, vmax, RewardConfig())
+    paper, terms = navigation_reward(
+        state, state.thrust, state.thrust, collided, outside, torch.zeros_like(collided), scene, vmax, RewardConfig()
+    )
     assert terms["exit"].tolist() == [0.0, -1.0, -1.0, 0.0]
     punished, _ = navigation_reward(
-        state, state.thrust, state.thrust, collided, outside, scene, vmax, RewardConfig(exit=5.0)
+        state,
+        state.thrust,
+        state.thrust,
+        collided,
+        outside,
+        torch.zeros_like(collided),
+        scene,
+        vmax,
+        RewardConfig(exit=5.0),
     )
     torch.testing.assert_close(paper - punished, torch.tensor([0.0, 5.0, 5.0, 0.0], dtype=F64))
 
@@ -248,6 +259,7 @@ def test_reward_without_obstacles_has_no_approach_terms():
         state,
         state.thrust,
         state.thrust,
+        torch.zeros(n, dtype=torch.bool),
         torch.zeros(n, dtype=torch.bool),
         torch.zeros(n, dtype=torch.bool),
         scene,
@@ -552,6 +564,27 @@ def test_hold_rule_flies_on_past_arrival_and_scores_the_end():
     assert episode["final_distance"][:2].tolist() == pytest.approx([0.1, 3.0], abs=0.05)
 
 
+@pytest.mark.parametrize("rule", ["arrival", "hold"])
+def test_arrival_pays_its_weight_on_the_step_that_reaches_the_target(rule):
+    """The arrival term is 1 exactly on steps that end within the success radius, under both rules, and the total
+    differs from the unweighted run by the weight there and nowhere else."""
+    totals, terms = [], []
+    for weight in (0.0, 7.0):
+        cfg = NavigationConfig(
+            n_envs=3, render_depth=False, seed=3, success_rule=rule, reward=RewardConfig(arrival=weight)
+        )
+        env = NavigationEnv(cfg)
+        env.reset()
+        offsets = torch.tensor([[0.1, 0.0, 0.0], [0.0, 0.45, 0.0], [0.8, 0.0, 0.0]])  # inside, inside, outside
+        env.scene.target[:] = env.state.position + offsets
+        _, reward, _, _, info = env.step(_hover(env))
+        totals.append(reward)
+        terms.append(info["reward_terms"]["arrival"])
+        assert info["success"].tolist() == [True, True, False] if rule == "arrival" else not info["success"].any()
+    assert terms[0].tolist() == terms[1].tolist() == [1.0, 1.0, 0.0]
+    torch.testing.assert_close(totals[1] - totals[0], torch.tensor([7.0, 7.0, 0.0]))
+
+
 def test_cli_lists_the_same_success_rules():
     from mad import cli
     from mad.envs.navigation import SUCCESS_RULES
@@ -677,12 +710,14 @@ def test_progress_term_sums_to_the_distance_covered_toward_the_target():
     for _ in range(1000):
         p = p + v * dt
         state = QuadState(p, v, hover, torch.tensor([[1.0, 0.0]], dtype=F64))
-        _, terms = navigation_reward(state, hover, hover, no, no, scene, torch.tensor([5.0], dtype=F64), RewardConfig())
+        _, terms = navigation_reward(
+            state, hover, hover, no, no, no, scene, torch.tensor([5.0], dtype=F64), RewardConfig()
+        )
         total += terms["progress"].item() * dt
     assert total == pytest.approx((start - (target - p).norm()).item(), rel=1e-3)
-    weighted, _ = navigation_reward(state, hover, hover, no, no, scene, torch.tensor([5.0], dtype=F64),
+    weighted, _ = navigation_reward(state, hover, hover, no, no, no, scene, torch.tensor([5.0], dtype=F64),
                                     RewardConfig(progress=0.5))  # fmt: skip
-    plain, _ = navigation_reward(state, hover, hover, no, no, scene, torch.tensor([5.0], dtype=F64), RewardConfig())
+    plain, _ = navigation_reward(state, hover, hover, no, no, no, scene, torch.tensor([5.0], dtype=F64), RewardConfig())
     assert (weighted - plain).item() == pytest.approx(0.5 * terms["progress"].item())
 
 
@@ -703,8 +738,8 @@ def test_capped_progress_pays_at_most_the_target_speed(offset, velocity, expecte
     state = QuadState(p, torch.tensor([velocity], dtype=F64), hover, torch.tensor([[1.0, 0.0]], dtype=F64))
     no = torch.zeros(1, dtype=torch.bool)
     v_max = torch.tensor([3.0], dtype=F64)
-    _, capped = navigation_reward(state, hover, hover, no, no, scene, v_max, RewardConfig(progress_capped=True))
-    _, plain = navigation_reward(state, hover, hover, no, no, scene, v_max, RewardConfig())
+    _, capped = navigation_reward(state, hover, hover, no, no, no, scene, v_max, RewardConfig(progress_capped=True))
+    _, plain = navigation_reward(state, hover, hover, no, no, no, scene, v_max, RewardConfig())
     assert capped["progress"].item() == pytest.approx(expected, abs=1e-9)
     assert plain["progress"].item() == pytest.approx(
         float(torch.tensor(offset) @ torch.tensor(velocity)) / float(torch.tensor(offset).norm())
