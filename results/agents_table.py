@@ -98,6 +98,21 @@ ROWS = [  # folder, note shown beside it (the README's order)
         "mad-dreamer-cpu-small-batch-s1",
         "the same, seed 1; `best.pt` (250 k env steps, 2,850 updates); latent mode; sampled",
     ),
+    (
+        "mad-dreamer-cpu-arrival-s0",
+        "that recipe with `env.reward.arrival=10`, stopped at 41 minutes; `best.pt` (275 k env steps, selected "
+        "between walls); latent mode; sampled",
+    ),
+    ("mad-dreamer-cpu-arrival-s1", "the same, seed 1; `best.pt` (275 k env steps); latent mode; sampled"),
+    (
+        "mad-dreamer-cpu-arrival-gamma99-s0",
+        "the arrival bonus, `agent.gamma=0.99` and validation without walls: the `cpu` preset's default run since, "
+        "60 minutes; `best.pt` (250 k env steps, 2,854 updates); latent mode; sampled",
+    ),
+    (
+        "mad-dreamer-cpu-arrival-gamma99-s1",
+        "the same, seed 1; `best.pt` (225 k env steps, 2,593 updates); latent mode; sampled",
+    ),
 ]
 OUTCOMES = ("success_rate", "collision_rate", "out_of_arena_rate", "time_out_rate")
 

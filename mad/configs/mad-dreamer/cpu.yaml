@@ -4,7 +4,8 @@
 extends: wm/cpu
 # Task and reward (issue 23, docs/agents.md "Curriculum and progress reward"): 64 envs for 4x the parallel episodes
 # (the same env steps per update), the cluttered scene without its side margin, walled so that leaving sideways ends
-# the episode, a capped progress reward toward the target and a success-driven obstacle-density curriculum.
+# the episode, a capped progress reward toward the target, a bonus for arriving and a success-driven obstacle-density
+# curriculum.
 env:
   n_envs: 64
   scene:
@@ -14,6 +15,8 @@ env:
     exit: 5.0
     progress: 0.1
     progress_capped: true
+    # +10 on the step that reaches the target (flights had settled 1-3 m short of it); adopted with agent.gamma below.
+    arrival: 10.0
   curriculum:
     enabled: true
     raise_above: 0.5
@@ -46,6 +49,10 @@ agent:
   # Backpropagation through the learnt dynamics instead of REINFORCE: REINFORCE never reached the trivial task's
   # target on 2 cores; this gradient does, and it kept the 30-minute DreamerV3 airborne.
   actor_gradient: dynamics
+  # A 100-step (3.3 s) discount horizon, PPO's, instead of DreamerV3's 333: with the arrival bonus and the walls-off
+  # validation below, the default hour's best agents arrived in 39 / 30 % of held-out cluttered flights (seeds 0 / 1)
+  # against 19 / 22 % (docs/agents.md "A shorter horizon, an arrival bonus").
+  gamma: 0.99
   init_std: 0.1
   min_std: 0.05
   # Speed: start the imagination from the world-model batch's posteriors (DreamerV3) instead of filtering 256
@@ -55,10 +62,12 @@ agent:
 # 16 world-model sequences per batch instead of wm/cpu's 24 (same length and replay ratio: more, smaller updates).
 batch_size: 16
 # Validation flights every 25 k env steps keep the best agent in best.pt: both seeds of this recipe peak (minutes
-# 25-30) and then collapse as the curriculum raises the density.
+# 25-30) and then collapse as the curriculum raises the density. They fly without the training walls, as mad eval
+# does: selected between walls, a seed-0 agent left the open arena sideways in 73 % of the held-out flights.
 validation:
   every: 25000
   episodes: 32
+  side_walls: false
 # A prefill that flies about instead of hovering, the world model trained alone on it first, and a quarter of each
 # batch ending in a crash so that the continuation head sees them.
 prefill_behaviour: wander
