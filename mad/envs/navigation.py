@@ -68,6 +68,12 @@ class RewardConfig:
     target speed after the velocity term, and the MAD-Dreamer runs of issue 23 went through such phases (6-9.5 m/s
     where 1.5-3 were asked, ending by leaving the arena). ``progress_capped`` caps the rate at the target speed
     ``|v_tar|`` of eq. (2), which also shrinks near the target (the sum is then no longer the distance covered).
+
+    ``arrival`` is not in the paper either (default 0): the weight of +1 on a step that ends at the target (within
+    ``env.success_radius``, without collision): under the arrival rule the one step that ends a successful flight,
+    under the hold rule every step spent there. Why: ``position`` (exp(-distance)) pays a hover a metre from the
+    target almost what it pays the arrival, and the ``cpu`` MAD-Dreamers' flights settled 1-3 m short of it. Alone
+    it did not stop that; the ``cpu`` preset adopts it with a 0.99 discount (docs/agents.md).
     """
 
     survival: float = 0.3
