@@ -10,8 +10,9 @@ entries of distinct replay windows, rolls the prior ``horizon`` steps with actio
   5th-95th percentile range of the returns; every step weighted by the imagined probability of still flying.
   With ``actor_gradient="dynamics"`` the actor instead ascends ``R_t / max(1, S) + eta H(pi)`` by backpropagating
   the lambda-returns through the reparameterised actions, the world model's prior dynamics, its reward head and the
-  critic (DreamerV1/V2's estimator for continuous actions; what SHAC does through the true simulator). The world
-  model's parameters get no gradient either way.
+  critic (DreamerV1/V2's estimator for continuous actions; what SHAC does through the true simulator), and with
+  ``continuation_gradient`` through the predicted continuation as well (DreamerV2: the returns' discounts are not
+  detached). The world model's parameters get no gradient either way.
 
 Indexing: ``s_0`` is the start state, ``a_t ~ pi(s_t)``, ``s_{t+1} = prior(s_t, a_t)``; the reward and
 continuation heads read ``s_{t+1}`` (the world model predicts each entry's reward of the transition into it).
@@ -62,6 +63,9 @@ class ActorCriticConfig:
     max_std: float = 1.0
     init_std: float = 0.25  # untrained actor's std: exploration noise costs jerk reward (0.25 = 5 m/s^2 per axis)
     actor_gradient: str = "reinforce"  # "reinforce" (DreamerV3, the paper) or "dynamics" (backprop through the model)
+    # with actor_gradient="dynamics": differentiate the returns through the predicted continuation too (DreamerV2),
+    # so a crash costs the actor the discounted future it forgoes, not only the reward head's collision penalty
+    continuation_gradient: bool = False
     grad_clip: float = 100.0
     eps: float = 1e-5
     precision: str = "float32"  # the passes: float32, bfloat16 (autocast) or auto; states, returns, losses in float32
@@ -88,6 +92,10 @@ class ActorCriticConfig:
         check_range("agent.grad_clip", self.grad_clip, 1e-6, 1e9)
         check_range("agent.eps", self.eps, 0.0, 1.0)
         check_choice("agent.actor_gradient", self.actor_gradient, ACTOR_GRADIENTS)
+        if not isinstance(self.continuation_gradient, bool):
+            raise ConfigError(f"agent.continuation_gradient must be true or false, got {self.continuation_gradient!r}")
+        if self.continuation_gradient and self.actor_gradient != "dynamics":
+            raise ConfigError('agent.continuation_gradient=true needs agent.actor_gradient="dynamics"')
         check_choice("agent.starts_from", self.starts_from, START_SOURCES)
         check_choice("agent.precision", self.precision, PRECISIONS)
 
@@ -260,6 +268,7 @@ class ActorCritic(nn.Module):
 
     def _dynamics_update(self, model: WorldModel, start: State) -> dict[str, Tensor]:
         """The ``actor_gradient="dynamics"`` step: the lambda-returns of a differentiable imagined rollout
+        (through the continuation head too with ``continuation_gradient``; the loss weights stay detached)
         backpropagated to the actor alone (``torch.autograd.grad`` over its parameters: the world model and the
         critic are only differentiated through), then the critic step of :meth:`learn` on the detached rollout."""
         cfg = self.cfg
@@ -269,7 +278,8 @@ class ActorCritic(nn.Module):
             heads = {k: v.float() for k, v in model.decode(feature[:, 1:], ("reward", "continuation")).items()}
             value = self.critic.value(feature).float()
         continuation = heads["continuation"].detach()
-        returns = lambda_returns(heads["reward"], continuation, value, cfg.gamma, cfg.lam)
+        discount = heads["continuation"] if cfg.continuation_gradient else continuation
+        returns = lambda_returns(heads["reward"], discount, value, cfg.gamma, cfg.lam)
         weight = _survival_weight(continuation, cfg.gamma)
         scale = self.normaliser.update(returns)
         with self._autocast(feature):

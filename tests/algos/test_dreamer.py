@@ -168,6 +168,85 @@ def test_dynamics_gradient_trains_the_actor_alone(precision):
     assert any(not torch.equal(v, actor_before[k]) for k, v in agent.actor.state_dict().items())
 
 
+class _SurvivalModel:
+    """A known world model where only surviving pays: the feature is the last action, every step earns +1, and
+    the flight goes on with probability ``sigmoid(4 a_x)``, so the best actions push x positive. The reward does
+    not depend on the action: a gradient can only come through the continuation."""
+
+    class rssm:
+        @staticmethod
+        def img_step(state: State, action: torch.Tensor, sample: bool = True) -> State:
+            return State(action, state.stoch, state.logits)
+
+    @staticmethod
+    def decode(feature: torch.Tensor, names) -> dict[str, torch.Tensor]:
+        return {"reward": torch.ones_like(feature[..., 0]), "continuation": torch.sigmoid(4.0 * feature[..., 0])}
+
+
+def _survival_agent(continuation_gradient: bool) -> ActorCritic:
+    cfg = ActorCriticConfig(
+        units=32,
+        layers=1,
+        starts=128,
+        horizon=8,
+        actor_lr=1e-3,
+        critic_lr=1e-3,
+        entropy=0.0,
+        actor_gradient="dynamics",
+        continuation_gradient=continuation_gradient,
+    )
+    return ActorCritic(cfg, features=3, actions=3)
+
+
+def _mean_x(agent: ActorCritic, probe: torch.Tensor) -> float:
+    with torch.no_grad():
+        return agent.actor.mean_action(probe)[:, 0].mean().item()
+
+
+def test_continuation_gradient_is_what_teaches_survival():
+    """On :class:`_SurvivalModel` the returns' only dependence on the actions is through the predicted
+    continuation. Detached (the default), the first update gives the actor an exactly zero gradient (constant
+    reward, zero-initialised critic output, no entropy bonus) and it does not move; with
+    ``agent.continuation_gradient`` its gradient is non-zero and the step raises the mean x action."""
+    empty = torch.zeros(128, 0, 1)
+    probe = torch.rand(256, 3) * 2 - 1
+    for continuation_gradient in (False, True):
+        torch.manual_seed(0)
+        agent = _survival_agent(continuation_gradient)
+        before, mean_before = copy.deepcopy(agent.actor.state_dict()), _mean_x(agent, probe)
+        metrics = agent.update(_SurvivalModel(), State(torch.rand(128, 3) * 2 - 1, empty, empty))
+        moved = any(not torch.equal(v, before[k]) for k, v in agent.actor.state_dict().items())
+        assert (metrics["agent/actor_grad_norm"].item() > 0) == continuation_gradient
+        assert moved == continuation_gradient
+        if continuation_gradient:
+            assert _mean_x(agent, probe) > mean_before
+
+
+@pytest.mark.learning
+def test_continuation_gradient_learns_to_survive(learning_seed, learning_record):
+    """With ``agent.continuation_gradient`` the actor learns :class:`_SurvivalModel`'s survival direction:
+    after 300 updates the mean x action from random states exceeds 0.8 (untrained: near 0). Sweep (seeds 0-7):
+    -0.17..0.20 before, 0.85-0.91 after."""
+    torch.manual_seed(learning_seed)
+    agent = _survival_agent(True)
+    empty = torch.zeros(128, 0, 1)
+    probe = torch.rand(256, 3) * 2 - 1
+    before = _mean_x(agent, probe)
+    for _ in range(300):
+        agent.update(_SurvivalModel(), State(torch.rand(128, 3) * 2 - 1, empty, empty))
+    after = _mean_x(agent, probe)
+    learning_record(before=before, after=after)
+    assert abs(before) < 0.3
+    assert after > 0.8
+
+
+def test_continuation_gradient_needs_the_dynamics_gradient():
+    with pytest.raises(ConfigError, match=r"agent\.continuation_gradient=true needs"):
+        ActorCriticConfig(continuation_gradient=True)
+    with pytest.raises(ConfigError, match=r"agent\.continuation_gradient must be true or false"):
+        ActorCriticConfig(actor_gradient="dynamics", continuation_gradient="yes")
+
+
 @pytest.mark.learning
 def test_actor_critic_learns_the_trivial_task_on_the_true_dynamics(trivial_task, learning_seed, learning_record):
     """The agent's learning step (:meth:`ActorCritic.learn`) on trajectories of the simulator itself in place of
