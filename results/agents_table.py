@@ -113,6 +113,12 @@ ROWS = [  # folder, note shown beside it (the README's order)
         "mad-dreamer-cpu-arrival-gamma99-s1",
         "the same, seed 1; `best.pt` (225 k env steps, 2,593 updates); latent mode; sampled",
     ),
+    (
+        "mad-dreamer-cpu-contgrad-s0",
+        "that default with `agent.continuation_gradient=true` (returns differentiated through the predicted "
+        "continuation); `best.pt` (200 k env steps, 2,300 updates); latent mode; sampled",
+    ),
+    ("mad-dreamer-cpu-contgrad-s1", "the same, seed 1; `best.pt` (375 k env steps, 4,150 updates); latent mode; sampled"),
 ]
 OUTCOMES = ("success_rate", "collision_rate", "out_of_arena_rate", "time_out_rate")
 
