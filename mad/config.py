@@ -47,6 +47,13 @@ def check_interval(name: str, value: tuple[float, float], low: float | None = No
         raise ConfigError(f"{name}={tuple(value)!r}: min must not exceed max")
 
 
+def check_bool(name: str, value: Any, optional: bool = False) -> None:
+    """Raise :class:`ConfigError` unless ``value`` is a bool (or None where ``optional``): dataclass configs built
+    in code bypass the YAML loader's type check, and a string like ``"false"`` would read as true."""
+    if not isinstance(value, bool) and not (optional and value is None):
+        raise ConfigError(f"{name} must be true{', false or null' if optional else ' or false'}, got {value!r}")
+
+
 def check_choice(name: str, value: Any, choices: typing.Iterable[Any]) -> None:
     choices = tuple(choices)
     if value not in choices:
@@ -107,8 +114,7 @@ def _coerce(value: Any, annotation: Any, path: str) -> Any:
             raise ConfigError(f"{path} must be an integer, got {value!r}")
         return value
     if annotation is bool:
-        if not isinstance(value, bool):
-            raise ConfigError(f"{path} must be true or false, got {value!r}")
+        check_bool(path, value)
         return value
     if annotation is str:
         if not isinstance(value, str):

@@ -118,7 +118,10 @@ ROWS = [  # folder, note shown beside it (the README's order)
         "that default with `agent.continuation_gradient=true` (returns differentiated through the predicted "
         "continuation); `best.pt` (200 k env steps, 2,300 updates); latent mode; sampled",
     ),
-    ("mad-dreamer-cpu-contgrad-s1", "the same, seed 1; `best.pt` (375 k env steps, 4,150 updates); latent mode; sampled"),
+    (
+        "mad-dreamer-cpu-contgrad-s1",
+        "the same, seed 1; `best.pt` (375 k env steps, 4,150 updates); latent mode; sampled",
+    ),
 ]
 OUTCOMES = ("success_rate", "collision_rate", "out_of_arena_rate", "time_out_rate")
 

@@ -12,7 +12,8 @@ entries of distinct replay windows, rolls the prior ``horizon`` steps with actio
   the lambda-returns through the reparameterised actions, the world model's prior dynamics, its reward head and the
   critic (DreamerV1/V2's estimator for continuous actions; what SHAC does through the true simulator), and with
   ``continuation_gradient`` through the predicted continuation as well (DreamerV2: the returns' discounts are not
-  detached). The world model's parameters get no gradient either way.
+  detached), and with ``reinforce_mix`` rho the objective mixes in REINFORCE: ``(1 - rho) R_t / S + rho log pi(a_t)
+  sg((R_t - v_t) / S)`` (DreamerV2's "both"). The world model's parameters get no gradient either way.
 
 Indexing: ``s_0`` is the start state, ``a_t ~ pi(s_t)``, ``s_{t+1} = prior(s_t, a_t)``; the reward and
 continuation heads read ``s_{t+1}`` (the world model predicts each entry's reward of the transition into it).
@@ -29,7 +30,7 @@ import torch
 from torch import Tensor, nn
 from torch.distributions import Independent, Normal
 
-from mad.config import ConfigError, check_choice, check_range
+from mad.config import ConfigError, check_bool, check_choice, check_range
 from mad.models.distributions import TwoHot
 from mad.models.networks import MLP
 from mad.models.precision import PRECISIONS, autocast
@@ -66,6 +67,10 @@ class ActorCriticConfig:
     # with actor_gradient="dynamics": differentiate the returns through the predicted continuation too (DreamerV2),
     # so a crash costs the actor the discounted future it forgoes, not only the reward head's collision penalty
     continuation_gradient: bool = False
+    # with actor_gradient="dynamics": the weight rho of a REINFORCE term mixed into the actor's objective,
+    # (1 - rho) R / S + rho log pi(a) sg((R - v) / S) (DreamerV2's "both"): a pathwise gradient cannot see a reward
+    # that jumps (the arrival bonus inside the success radius), sampled actions that cross the jump can
+    reinforce_mix: float = 0.0
     grad_clip: float = 100.0
     eps: float = 1e-5
     precision: str = "float32"  # the passes: float32, bfloat16 (autocast) or auto; states, returns, losses in float32
@@ -92,10 +97,15 @@ class ActorCriticConfig:
         check_range("agent.grad_clip", self.grad_clip, 1e-6, 1e9)
         check_range("agent.eps", self.eps, 0.0, 1.0)
         check_choice("agent.actor_gradient", self.actor_gradient, ACTOR_GRADIENTS)
-        if not isinstance(self.continuation_gradient, bool):
-            raise ConfigError(f"agent.continuation_gradient must be true or false, got {self.continuation_gradient!r}")
+        check_bool("agent.continuation_gradient", self.continuation_gradient)
         if self.continuation_gradient and self.actor_gradient != "dynamics":
             raise ConfigError('agent.continuation_gradient=true needs agent.actor_gradient="dynamics"')
+        check_range("agent.reinforce_mix", self.reinforce_mix, 0.0, 1.0)
+        if self.reinforce_mix and self.actor_gradient != "dynamics":
+            raise ConfigError(
+                f'agent.reinforce_mix={self.reinforce_mix} needs agent.actor_gradient="dynamics" (REINFORCE alone: '
+                'agent.actor_gradient="reinforce")'
+            )
         check_choice("agent.starts_from", self.starts_from, START_SOURCES)
         check_choice("agent.precision", self.precision, PRECISIONS)
 
@@ -272,7 +282,7 @@ class ActorCritic(nn.Module):
         backpropagated to the actor alone (``torch.autograd.grad`` over its parameters: the world model and the
         critic are only differentiated through), then the critic step of :meth:`learn` on the detached rollout."""
         cfg = self.cfg
-        states, _ = self.imagine(model, start, differentiable=True)
+        states, actions = self.imagine(model, start, differentiable=True)
         feature = states.feature  # [B, H + 1, F], differentiable in the actor's parameters
         with self._autocast(feature):  # (agent.precision: the heads' passes; their outputs in float32)
             heads = {k: v.float() for k, v in model.decode(feature[:, 1:], ("reward", "continuation")).items()}
@@ -283,8 +293,14 @@ class ActorCritic(nn.Module):
         weight = _survival_weight(continuation, cfg.gamma)
         scale = self.normaliser.update(returns)
         with self._autocast(feature):
-            entropy = self.actor(feature[:, :-1].detach()).entropy()
-        actor_loss = -(weight * (returns / scale + cfg.entropy * entropy)).mean()
+            policy = self.actor(feature[:, :-1].detach())
+        entropy = policy.entropy()
+        objective = returns / scale
+        if cfg.reinforce_mix:
+            advantage = ((returns - value[:, :-1]) / scale).detach()
+            reinforce = policy.log_prob(actions.detach()) * advantage
+            objective = (1.0 - cfg.reinforce_mix) * objective + cfg.reinforce_mix * reinforce
+        actor_loss = -(weight * (objective + cfg.entropy * entropy)).mean()
         _check_finite("agent/actor_loss", actor_loss)
         parameters = list(self.actor.parameters())
         gradients = torch.autograd.grad(actor_loss, parameters)

@@ -18,7 +18,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from mad.config import ConfigError, check_range
+from mad.config import check_bool, check_range
 from mad.envs.evaluation import evaluate_policy
 from mad.envs.navigation import NavigationConfig, NavigationEnv
 from mad.envs.policies import Policy
@@ -37,8 +37,7 @@ class ValidationConfig:
     def __post_init__(self) -> None:
         check_range("validation.every", self.every, 0, 1e12)
         check_range("validation.episodes", self.episodes, 1, 1 << 16)
-        if self.side_walls is not None and not isinstance(self.side_walls, bool):
-            raise ConfigError(f"validation.side_walls must be true, false or null, got {self.side_walls!r}")
+        check_bool("validation.side_walls", self.side_walls, optional=True)
 
 
 def rank(scores: dict[str, float]) -> tuple[float, float]:

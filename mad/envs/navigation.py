@@ -29,7 +29,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from mad.config import ConfigError, check_choice, check_interval, check_range
+from mad.config import ConfigError, check_bool, check_choice, check_interval, check_range
 from mad.envs.curriculum import Curriculum, CurriculumConfig
 from mad.sim import dynamics, tensors
 from mad.sim.camera import Camera, CameraConfig
@@ -92,8 +92,7 @@ class RewardConfig:
     def __post_init__(self) -> None:
         for name in REWARD_TERMS:
             check_range(f"reward.{name}", getattr(self, name), 0.0, 1e3)
-        if not isinstance(self.progress_capped, bool):
-            raise ConfigError(f"reward.progress_capped must be true or false, got {self.progress_capped!r}")
+        check_bool("reward.progress_capped", self.progress_capped)
 
 
 @dataclass

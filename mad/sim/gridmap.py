@@ -44,7 +44,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from mad.config import ConfigError, check_choice, check_interval, check_range
+from mad.config import ConfigError, check_bool, check_choice, check_interval, check_range
 from mad.sim.camera import Camera
 from mad.sim.scene import Scene
 
@@ -72,8 +72,7 @@ class GridConfig:
         check_choice("grid.history", self.history, HISTORIES)
         if not isinstance(self.history_cells, int) or not 1 <= self.history_cells <= 16:
             raise ConfigError(f"grid.history_cells must be an integer in [1, 16], got {self.history_cells!r}")
-        if not isinstance(self.free_on_no_return, bool):
-            raise ConfigError(f"grid.free_on_no_return must be true or false, got {self.free_on_no_return!r}")
+        check_bool("grid.free_on_no_return", self.free_on_no_return)
         for name in ("x_range", "y_range", "z_range"):
             extent = getattr(self, name)
             check_interval(f"grid.{name}", extent, -1e4, 1e4)

@@ -183,7 +183,8 @@ class _SurvivalModel:
         return {"reward": torch.ones_like(feature[..., 0]), "continuation": torch.sigmoid(4.0 * feature[..., 0])}
 
 
-def _survival_agent(continuation_gradient: bool) -> ActorCritic:
+def _toy_agent(**options) -> ActorCritic:
+    """A small dynamics-gradient actor-critic on 3-d features and actions, no entropy bonus, with ``options``."""
     cfg = ActorCriticConfig(
         units=32,
         layers=1,
@@ -193,7 +194,7 @@ def _survival_agent(continuation_gradient: bool) -> ActorCritic:
         critic_lr=1e-3,
         entropy=0.0,
         actor_gradient="dynamics",
-        continuation_gradient=continuation_gradient,
+        **options,
     )
     return ActorCritic(cfg, features=3, actions=3)
 
@@ -212,7 +213,7 @@ def test_continuation_gradient_is_what_teaches_survival():
     probe = torch.rand(256, 3) * 2 - 1
     for continuation_gradient in (False, True):
         torch.manual_seed(0)
-        agent = _survival_agent(continuation_gradient)
+        agent = _toy_agent(continuation_gradient=continuation_gradient)
         before, mean_before = copy.deepcopy(agent.actor.state_dict()), _mean_x(agent, probe)
         metrics = agent.update(_SurvivalModel(), State(torch.rand(128, 3) * 2 - 1, empty, empty))
         moved = any(not torch.equal(v, before[k]) for k, v in agent.actor.state_dict().items())
@@ -228,7 +229,7 @@ def test_continuation_gradient_learns_to_survive(learning_seed, learning_record)
     after 300 updates the mean x action from random states exceeds 0.8 (untrained: near 0). Sweep (seeds 0-7):
     -0.17..0.20 before, 0.85-0.91 after."""
     torch.manual_seed(learning_seed)
-    agent = _survival_agent(True)
+    agent = _toy_agent(continuation_gradient=True)
     empty = torch.zeros(128, 0, 1)
     probe = torch.rand(256, 3) * 2 - 1
     before = _mean_x(agent, probe)
@@ -240,11 +241,62 @@ def test_continuation_gradient_learns_to_survive(learning_seed, learning_record)
     assert after > 0.8
 
 
-def test_continuation_gradient_needs_the_dynamics_gradient():
+class _StepModel(_PointModel):
+    """:class:`_PointModel`'s dynamics with a reward that jumps: +1 for reaching ``x' > 0.5``, else 0 (the
+    arrival bonus in one dimension). Its derivative is zero wherever it exists: no pathwise gradient."""
+
+    @staticmethod
+    def decode(feature: torch.Tensor, names) -> dict[str, torch.Tensor]:
+        reward = (feature[..., 0] > 0.5).float()
+        return {"reward": reward, "continuation": torch.ones_like(reward)}
+
+
+def test_reinforce_mix_sees_a_reward_that_jumps():
+    """On :class:`_StepModel` the pure dynamics gradient of the first update is exactly zero (step reward,
+    zero-initialised critic output, no entropy bonus): the actor does not move. With ``agent.reinforce_mix`` the
+    sampled actions that reach the bonus earn more than those that do not, and the actor moves."""
+    empty = torch.zeros(128, 0, 1)
+    for reinforce_mix in (0.0, 0.5):
+        torch.manual_seed(0)
+        agent = _toy_agent(reinforce_mix=reinforce_mix)
+        before = copy.deepcopy(agent.actor.state_dict())
+        metrics = agent.update(_StepModel(), State(torch.rand(128, 3) * 2 - 1, empty, empty))
+        moved = any(not torch.equal(v, before[k]) for k, v in agent.actor.state_dict().items())
+        assert (metrics["agent/actor_grad_norm"].item() > 0) == bool(reinforce_mix)
+        assert moved == bool(reinforce_mix)
+
+
+@pytest.mark.learning
+def test_reinforce_mix_learns_a_reward_that_jumps(learning_seed, learning_record):
+    """With ``agent.reinforce_mix=0.5`` the actor learns to reach :class:`_StepModel`'s bonus: after 300 updates
+    the mean x action from random states exceeds 0.5 (untrained: near 0), and more imagined steps earn it. Sweep
+    (seeds 0-7): mean x action -0.17..0.20 before, 0.90-0.94 after; imagined reward 0.21-0.38 in the first 20
+    updates, 0.63-0.65 in the last 20."""
+    torch.manual_seed(learning_seed)
+    agent = _toy_agent(reinforce_mix=0.5)
+    empty = torch.zeros(128, 0, 1)
+    probe = torch.rand(256, 3) * 2 - 1
+    before, rewards = _mean_x(agent, probe), []
+    for _ in range(300):
+        metrics = agent.update(_StepModel(), State(torch.rand(128, 3) * 2 - 1, empty, empty))
+        rewards.append(metrics["agent/imagined_reward"].item())
+    after = _mean_x(agent, probe)
+    first, last = sum(rewards[:20]) / 20, sum(rewards[-20:]) / 20
+    learning_record(before=before, after=after, first_reward=first, last_reward=last)
+    assert abs(before) < 0.3
+    assert after > 0.5
+    assert last > first + 0.1
+
+
+def test_mixing_options_need_the_dynamics_gradient():
     with pytest.raises(ConfigError, match=r"agent\.continuation_gradient=true needs"):
         ActorCriticConfig(continuation_gradient=True)
     with pytest.raises(ConfigError, match=r"agent\.continuation_gradient must be true or false"):
         ActorCriticConfig(actor_gradient="dynamics", continuation_gradient="yes")
+    with pytest.raises(ConfigError, match=r"agent\.reinforce_mix=0\.5 needs"):
+        ActorCriticConfig(reinforce_mix=0.5)
+    with pytest.raises(ConfigError, match=r"agent\.reinforce_mix"):
+        ActorCriticConfig(actor_gradient="dynamics", reinforce_mix=1.5)
 
 
 @pytest.mark.learning

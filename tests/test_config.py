@@ -1,0 +1,29 @@
+"""The config checks every dataclass config shares (mad/config.py)."""
+
+from __future__ import annotations
+
+import pytest
+
+from mad.config import ConfigError, check_bool
+
+
+@pytest.mark.parametrize("value", [True, False])
+def test_check_bool_takes_bools(value):
+    check_bool("agent.flag", value)
+    check_bool("agent.flag", value, optional=True)
+
+
+def test_check_bool_takes_none_only_where_optional():
+    check_bool("validation.side_walls", None, optional=True)
+    with pytest.raises(ConfigError, match=r"agent\.flag must be true or false, got None"):
+        check_bool("agent.flag", None)
+
+
+@pytest.mark.parametrize("value", ["false", "true", 0, 1, 1.0])
+def test_check_bool_refuses_look_alikes_and_names_the_field(value):
+    """``"false"`` is truthy and ``0`` / ``1`` compare equal to the bools: each is refused, naming the field and
+    what it takes."""
+    with pytest.raises(ConfigError, match=r"^grid\.flag must be true or false, got "):
+        check_bool("grid.flag", value)
+    with pytest.raises(ConfigError, match=r"^grid\.flag must be true, false or null, got "):
+        check_bool("grid.flag", value, optional=True)
