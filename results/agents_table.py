@@ -114,8 +114,13 @@ ROWS = [  # folder, note shown beside it (the README's order)
         "the same, seed 1; `best.pt` (225 k env steps, 2,593 updates); latent mode; sampled",
     ),
     (
+        "mad-dreamer-cpu-default-s1",
+        "the default run of seed 1 rerun a day later on a fresh machine: the same `best.pt`; latent mode; sampled",
+    ),
+    ("mad-dreamer-cpu-default-s2", "the default run, seed 2; `best.pt` (300 k env steps); latent mode; sampled"),
+    (
         "mad-dreamer-cpu-contgrad-s0",
-        "that default with `agent.continuation_gradient=true` (returns differentiated through the predicted "
+        "the default with `agent.continuation_gradient=true` (returns differentiated through the predicted "
         "continuation); `best.pt` (200 k env steps, 2,300 updates); latent mode; sampled",
     ),
     (
