@@ -130,6 +130,13 @@ def _survival_weight(continuation: Tensor, gamma: float) -> Tensor:
     return torch.cumprod(gamma * alive, 1) / gamma
 
 
+def _reinforce_objective(policy: Independent, actions: Tensor, returns: Tensor, value: Tensor, scale: Tensor) -> Tensor:
+    """REINFORCE's per-step objective [B, H]: ``log pi(a_t) sg((R_t - v_t) / S)`` of the ``actions`` [B, H, A]
+    under ``policy``, with the lambda-returns [B, H] and values [B, H + 1] of states 0..H."""
+    advantage = ((returns - value[:, :-1]) / scale).detach()
+    return policy.log_prob(actions.detach()) * advantage
+
+
 def _check_finite(name: str, loss: Tensor) -> None:
     """Refuse a non-finite loss before it reaches the optimiser (the networks stay as they were)."""
     if not torch.isfinite(loss):
@@ -297,8 +304,7 @@ class ActorCritic(nn.Module):
         entropy = policy.entropy()
         objective = returns / scale
         if cfg.reinforce_mix:
-            advantage = ((returns - value[:, :-1]) / scale).detach()
-            reinforce = policy.log_prob(actions.detach()) * advantage
+            reinforce = _reinforce_objective(policy, actions, returns, value, scale)
             objective = (1.0 - cfg.reinforce_mix) * objective + cfg.reinforce_mix * reinforce
         actor_loss = -(weight * (objective + cfg.entropy * entropy)).mean()
         _check_finite("agent/actor_loss", actor_loss)
@@ -322,12 +328,11 @@ class ActorCritic(nn.Module):
             returns = lambda_returns(reward, continuation, value, cfg.gamma, cfg.lam)  # [B, H]
             weight = _survival_weight(continuation, cfg.gamma)
             scale = self.normaliser.update(returns)
-            advantage = (returns - value[:, :-1]) / scale
 
         policy = self.actor(feature[:, :-1])
-        log_prob = policy.log_prob(actions)
         entropy = policy.entropy()
-        actor_loss = -(weight * (log_prob * advantage + cfg.entropy * entropy)).mean()
+        objective = _reinforce_objective(policy, actions, returns, value, scale)
+        actor_loss = -(weight * (objective + cfg.entropy * entropy)).mean()
         _check_finite("agent/actor_loss", actor_loss)
         self.actor_optimizer.zero_grad(set_to_none=True)
         actor_loss.backward()
