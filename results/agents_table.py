@@ -127,6 +127,15 @@ ROWS = [  # folder, note shown beside it (the README's order)
         "mad-dreamer-cpu-contgrad-s1",
         "the same, seed 1; `best.pt` (375 k env steps, 4,150 updates); latent mode; sampled",
     ),
+    (
+        "mad-dreamer-cpu-replay1m-s0",
+        "the default with `replay.capacity=1000000` (the whole run kept, not the last 200 k entries); `best.pt` "
+        "(250 k env steps, 2,850 updates); latent mode; sampled",
+    ),
+    (
+        "mad-dreamer-cpu-replay1m-s2",
+        "the same, seed 2; `best.pt` (400 k env steps, 4,400 updates); latent mode; sampled",
+    ),
 ]
 OUTCOMES = ("success_rate", "collision_rate", "out_of_arena_rate", "time_out_rate")
 
