@@ -195,15 +195,33 @@ class Replay:
         return out
 
     def state_dict(self) -> dict[str, Tensor]:
-        return {**{f"data.{k}": v for k, v in self.data.items()}, "position": self.position, "count": self.count}
+        """The slots written so far (fields [n_envs, filled, ...]: a replay saved early in a run is only as large as
+        what it holds) and the entries written per env (the write positions follow from them)."""
+        filled = int(self.count.clamp(max=self.length).max())
+        data = {key: value if filled == self.length else value[:, :filled].clone() for key, value in self.data.items()}
+        return {**{f"data.{k}": v for k, v in data.items()}, "count": self.count}
 
     def load_state_dict(self, state: dict[str, Tensor]) -> None:
+        """Refill from :meth:`state_dict`: into a replay of the same capacity, or of a larger one while the saved
+        replay had not wrapped (its entries are then each env's history from the start)."""
+        count = state["count"]
+        if count.shape != self.count.shape:
+            raise ValueError(f"the saved replay has {count.numel()} envs, this one {self.n_envs} (env.n_envs changed?)")
+        saved = state["data.depth"].shape[1]
+        wrapped = bool((count > saved).any())
+        if saved > self.length or (wrapped and saved != self.length):
+            raise ValueError(
+                f"the saved replay holds {saved} entries per env{' and has wrapped' if wrapped else ''}; this one "
+                f"holds {self.length} (replay.capacity changed?)"
+            )
         for key, value in self.data.items():
-            if state[f"data.{key}"].shape != value.shape:
+            stored = state[f"data.{key}"]
+            if stored.shape[2:] != value.shape[2:]:
                 raise ValueError(
-                    f"replay field {key} has shape {tuple(state[f'data.{key}'].shape)}, expected "
-                    f"{tuple(value.shape)} (capacity / n_envs changed?)"
+                    f"replay field {key} has entries of shape {tuple(stored.shape[2:])}, expected "
+                    f"{tuple(value.shape[2:])} (the camera, grid or observation changed?)"
                 )
-            value.copy_(state[f"data.{key}"])
-        self.position.copy_(state["position"])
-        self.count.copy_(state["count"])
+            value.zero_()
+            value[:, :saved].copy_(stored)
+        self.count.copy_(count)
+        self.position.copy_(count % self.length)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import io
+
 import pytest
 import torch
 from hypothesis import given, settings
@@ -90,15 +92,62 @@ def test_partial_adds_and_windows_inside_episodes():
     assert replay.bytes_per_entry == 2 * 3 * 2 + 9 * 4 + 3 * 4 + 4 + 1 + 1 + 2 * 3
 
 
-def test_state_dict_round_trip():
-    replay = _replay()
-    for step in range(7):
-        replay.add(_entry(3, step, torch.full((3,), step == 0)))
+def _filled(replay, steps, n=3):
+    for step in range(steps):
+        replay.add(_entry(n, step, torch.full((n,), step % 9 == 0)))
+    return replay
+
+
+def _same_draws(a, b, draws=3):
+    for seed in range(draws):
+        x = a.sample(4, 3, torch.Generator().manual_seed(seed), terminal_fraction=0.5)
+        y = b.sample(4, 3, torch.Generator().manual_seed(seed), terminal_fraction=0.5)
+        assert x.keys() == y.keys() and all(torch.equal(x[k], y[k]) for k in x)
+
+
+@pytest.mark.parametrize("steps", [7, 20, 33])  # part-filled, exactly full, wrapped (20 entries per env)
+def test_state_dict_round_trip(steps):
+    replay = _filled(_replay(), steps)
     other = _replay()
     other.load_state_dict(replay.state_dict())
-    g1, g2 = torch.Generator().manual_seed(5), torch.Generator().manual_seed(5)
-    a, b = replay.sample(4, 3, g1), other.sample(4, 3, g2)
-    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert torch.equal(other.position, replay.position) and other.size == replay.size
+    _same_draws(replay, other)
+    # and over a replay that held other entries before: nothing of them is left
+    stale = _filled(_replay(), 40)
+    stale.load_state_dict(replay.state_dict())
+    _same_draws(replay, stale)
+
+
+def test_state_dict_holds_only_the_written_slots():
+    replay = _filled(_replay(capacity=3 * 1000), 7)
+    state = replay.state_dict()
+    assert all(state[f"data.{key}"].shape[1] == 7 for key in replay.data)
+    buffer = io.BytesIO()
+    torch.save(state, buffer)
+    assert buffer.tell() < 7 * 3 * replay.bytes_per_entry + 10_000  # not the 1,000 slots per env allocated
+
+
+def test_an_unwrapped_replay_loads_into_a_larger_one_and_draws_the_same_windows():
+    replay = _filled(_replay(capacity=60), 15)
+    larger = _replay(capacity=600)
+    larger.load_state_dict(replay.state_dict())
+    assert larger.size == replay.size == 45
+    _same_draws(replay, larger)
+    assert all(torch.equal(larger.sequences()[k], replay.sequences()[k]) for k in replay.data)
+
+
+@pytest.mark.parametrize(
+    ("source", "target", "message"),
+    [
+        (dict(capacity=60), dict(capacity=600), "has wrapped"),  # a wrapped history has no start to put at slot 0
+        (dict(capacity=600), dict(capacity=60), "holds 30 entries per env"),  # more than fit
+        (dict(capacity=60), dict(capacity=80, n_envs=4), "n_envs"),
+    ],
+)
+def test_loading_a_replay_that_does_not_fit_is_refused(source, target, message):
+    replay = _filled(_replay(**source), 30)
+    with pytest.raises(ValueError, match=message):
+        _replay(**target).load_state_dict(replay.state_dict())
 
 
 def test_default_bytes_per_entry():
