@@ -136,6 +136,16 @@ ROWS = [  # folder, note shown beside it (the README's order)
         "mad-dreamer-cpu-replay1m-s2",
         "the same, seed 2; `best.pt` (400 k env steps, 4,400 updates); latent mode; sampled",
     ),
+    (
+        "mad-dreamer-cpu-replay1m-s1",
+        "the same, seed 1 (a slower day: 1.37 updates/s); `best.pt` (325 k env steps, 3,600 updates): the `cpu` "
+        "preset's default run since; latent mode; sampled",
+    ),
+    (
+        "mad-dreamer-cpu-replay1m-rmix30-s0",
+        "the whole-run replay with `agent.reinforce_mix=0.3`, seed 0; `best.pt` (375 k env steps, 4,150 updates); "
+        "latent mode; sampled",
+    ),
 ]
 OUTCOMES = ("success_rate", "collision_rate", "out_of_arena_rate", "time_out_rate")
 

@@ -69,8 +69,13 @@ validation:
   episodes: 32
   side_walls: false
 # A prefill that flies about instead of hovering, the world model trained alone on it first, and a quarter of each
-# batch ending in a crash so that the continuation head sees them.
+# batch ending in a crash so that the continuation head sees them. The replay keeps the whole run (the 1 M env-step
+# budget, 2.2 GB) instead of wm/cpu's last 200 k entries: full at minute ~21, where every seed of the recipe peaked,
+# it overwrote the wander prefill and the early flights, and the model's imagined climb fell to ~0.6 of the true
+# one; kept, the default hour's best agents arrived in 38 / 38 / 23 % of held-out cluttered flights (seeds 0 / 1 /
+# 2) against 39 / 30 / 9 % (docs/agents.md "A replay that keeps the whole hour").
 prefill_behaviour: wander
 pretrain_updates: 300
 replay:
+  capacity: 1000000
   terminal_fraction: 0.25
