@@ -221,7 +221,7 @@ class Replay:
                     f"replay field {key} has entries of shape {tuple(stored.shape[2:])}, expected "
                     f"{tuple(value.shape[2:])} (the camera, grid or observation changed?)"
                 )
-            value.zero_()
             value[:, :saved].copy_(stored)
+            value[:, saved:].zero_()
         self.count.copy_(count)
         self.position.copy_(count % self.length)
