@@ -23,13 +23,13 @@ from mad.algos.run import (
     prepare_run_dir,
     progress_postfix,
     rank_state,
+    run_logger,
     save_run_checkpoint,
 )
 from mad.config import check_range, to_dict
 from mad.envs.navigation import NavigationConfig, NavigationEnv
 from mad.utils.checkpoint import load_checkpoint, rng_state, set_rng_state
 from mad.utils.distributed import broadcast_modules, init_world
-from mad.utils.metrics import MetricLogger
 
 
 @dataclass
@@ -81,7 +81,7 @@ class OnPolicyTrainer:
         self.obs = self.env.reset()
         self.after_reset(self.obs)
         self.stats = EpisodeStats()
-        self.logger = MetricLogger(self.run_dir, tensorboard=cfg.tensorboard, enabled=self.world.main)
+        self.logger = run_logger(self.run_dir, cfg.tensorboard, self.world, self.env_steps if resume else None)
 
     # ------------------------------------------------------------------------------------ subclass hooks
     def build(self) -> None:

@@ -17,6 +17,7 @@ from torch import Tensor
 from mad.config import ConfigError, save_config
 from mad.utils.checkpoint import load_checkpoint, save_checkpoint
 from mad.utils.distributed import SINGLE, World
+from mad.utils.metrics import MetricLogger
 
 CHECKPOINT = "checkpoint.pt"
 REPLAY = "replay.pt"
@@ -50,6 +51,13 @@ def prepare_run_dir(run_dir: str | Path, cfg, resume: bool, world: World = SINGL
         save_config(cfg, run_dir / CONFIG)
     world.barrier()
     return checkpoint
+
+
+def run_logger(run_dir: Path, tensorboard: bool, world: World, resumed_at: int | None) -> MetricLogger:
+    """The run's metrics logger (rank 0 writes). A run resumed from a checkpoint at ``resumed_at`` env steps
+    drops the records a killed call logged after it; a new run (None) starts new metrics files."""
+    keep_through = -1 if resumed_at is None else resumed_at
+    return MetricLogger(run_dir, tensorboard=tensorboard, enabled=world.main, keep_through=keep_through)
 
 
 def replay_path(run_dir: Path, world: World) -> Path:

@@ -31,6 +31,7 @@ from mad.algos.run import (
     prepare_run_dir,
     progress_postfix,
     rank_state,
+    run_logger,
     save_replay,
     save_run_checkpoint,
 )
@@ -44,7 +45,6 @@ from mad.models.world_model import Spaces, WorldModel, WorldModelConfig
 from mad.sim.fusion import REFERENCE_MAPS
 from mad.utils.checkpoint import load_checkpoint, rng_state, set_rng_state
 from mad.utils.distributed import broadcast_modules, init_world, optimizer_step
-from mad.utils.metrics import MetricLogger
 
 
 @dataclass
@@ -247,7 +247,7 @@ class WorldModelTrainer:
         policy_seed = world.seed(cfg.seed + 1 + self.updates)  # a resumed run does not replay the same noise
         self.collector = Collector(self.env, self.replay, self.behaviour_policy(policy_seed))
         self.eval_batch = evaluation_set(cfg) if world.main else None
-        self.logger = MetricLogger(self.run_dir, tensorboard=cfg.tensorboard, enabled=world.main)
+        self.logger = run_logger(self.run_dir, cfg.tensorboard, world, self.env_steps if resume else None)
 
     def parameter_counts(self) -> dict[str, int]:
         return self.model.parameter_counts()

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from pathlib import Path
 
 import torch
@@ -13,15 +14,26 @@ class MetricLogger:
     """``log(step, {name: value})`` appends ``{"step": step, name: value, ...}`` to ``run_dir/metrics.jsonl``
     (flushed per record, so a killed run keeps everything logged so far) and writes TensorBoard scalars.
     ``close()`` ends a training call; a later ``log`` opens the files again and appends (training continued).
-    A logger that is not ``enabled`` (the ranks other than 0 of a distributed run) only returns the records."""
+    A logger that is not ``enabled`` (the ranks other than 0 of a distributed run) only returns the records.
 
-    def __init__(self, run_dir: str | Path, tensorboard: bool = True, enabled: bool = True):
+    ``keep_through`` is the env step a run starts from: the records an earlier call logged after it are dropped
+    when the logger opens, from ``metrics.jsonl`` and TensorBoard (``purge_step``). A run resumed from its
+    checkpoint passes the checkpoint's step (a killed call's records past its last checkpoint would otherwise
+    repeat those steps); a new run passes -1 (a new file). ``None`` keeps everything."""
+
+    def __init__(
+        self, run_dir: str | Path, tensorboard: bool = True, enabled: bool = True, keep_through: int | None = None
+    ):
         self.run_dir = Path(run_dir)
         self.path = self.run_dir / "metrics.jsonl"
         self.tensorboard = tensorboard
         self.enabled = enabled
         self._file = None
         self._writer = None
+        self._purge_step = None
+        if enabled and keep_through is not None:
+            _keep_records_through(self.path, keep_through)
+            self._purge_step = keep_through + 1
         self._open()
 
     def _open(self) -> None:
@@ -32,7 +44,8 @@ class MetricLogger:
         if self.tensorboard:
             from torch.utils.tensorboard import SummaryWriter
 
-            self._writer = SummaryWriter(str(self.run_dir / "tensorboard"))
+            self._writer = SummaryWriter(str(self.run_dir / "tensorboard"), purge_step=self._purge_step)
+            self._purge_step = None  # (a reopened writer continues this call's events)
 
     def log(self, step: int, metrics: dict[str, float | torch.Tensor]) -> dict[str, float]:
         if self._file is None:
@@ -58,6 +71,19 @@ class MetricLogger:
 
 def _scalar(value: float | torch.Tensor) -> float:
     return float(value.detach().float().mean()) if isinstance(value, torch.Tensor) else float(value)
+
+
+def _keep_records_through(path: Path, step: int) -> None:
+    """Rewrite ``path`` (atomically) with only its records logged at or before ``step``; torn lines go too."""
+    if not path.is_file():
+        return
+    records = read_metrics(path)
+    kept = [record for record in records if record.get("step", 0) <= step]
+    if len(kept) == len(path.read_text().splitlines()):
+        return
+    temporary = path.with_name(path.name + ".tmp")
+    temporary.write_text("".join(json.dumps(record) + "\n" for record in kept))
+    os.replace(temporary, path)
 
 
 def read_metrics(path: str | Path) -> list[dict[str, float]]:

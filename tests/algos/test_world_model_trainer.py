@@ -65,6 +65,8 @@ def test_kill_and_resume_continues_counters_and_optimiser(tmp_path):
     assert saved["env_steps"] == first.env_steps == 320 and saved["updates"] == first.updates > 0
     with pytest.raises(ValueError, match="already holds a run"):
         WorldModelTrainer(_config(), run)
+    with (run / "metrics.jsonl").open("a") as f:
+        f.write('{"step": 400, "loss/total": 123.0}\n')  # logged by a killed call after its last checkpoint
     resumed = WorldModelTrainer(_config("env_steps=480"), run, resume=True)
     assert resumed.env_steps == 320 and resumed.updates == first.updates
     assert resumed.replay.size == first.replay.size + 4  # restored, plus the fresh episodes' first observations
@@ -74,6 +76,9 @@ def test_kill_and_resume_continues_counters_and_optimiser(tmp_path):
     resumed.train(progress=False)
     assert resumed.env_steps == 480 and resumed.updates > first.updates
     assert load_checkpoint(run / CHECKPOINT)["updates"] == resumed.updates
+    steps = [record["step"] for record in read_metrics(run / "metrics.jsonl")]
+    assert steps == sorted(steps) and steps[-1] == 480  # in order: the killed call's record went
+    assert all(record.get("loss/total") != 123.0 for record in read_metrics(run / "metrics.jsonl"))
 
 
 def test_nan_loss_stops_with_a_clear_message_and_keeps_the_checkpoint(tmp_path):
