@@ -22,7 +22,7 @@ from mad.config import check_bool, check_range
 from mad.envs.evaluation import evaluate_policy
 from mad.envs.navigation import NavigationConfig, NavigationEnv
 from mad.envs.policies import Policy
-from mad.utils.checkpoint import save_checkpoint
+from mad.utils.checkpoint import load_checkpoint, save_checkpoint
 
 BEST = "best.pt"
 VALIDATION_SEED_OFFSET = 10_007
@@ -86,5 +86,12 @@ class Validator:
         return {"best": self.best, "last_at": self.last_at}
 
     def load_state_dict(self, state: dict) -> None:
+        """Restore a checkpoint's state. A ``best.pt`` written after that checkpoint (by a call killed before its
+        next one) keeps its place: its rank is the bar a later agent must beat, so resuming never overwrites it
+        with a worse one."""
         self.best = None if state["best"] is None else tuple(state["best"])
         self.last_at = int(state["last_at"])
+        path = self.run_dir / BEST
+        if path.is_file():
+            on_disk = rank(load_checkpoint(path)["validation_scores"])
+            self.best = on_disk if self.best is None else max(self.best, on_disk)

@@ -18,7 +18,7 @@ from mad.envs.evaluation import evaluate_policy
 from mad.envs.navigation import NavigationConfig
 from mad.envs.policies import make_policy
 from mad.sim.scene import SceneConfig
-from mad.utils.checkpoint import load_checkpoint
+from mad.utils.checkpoint import load_checkpoint, save_checkpoint
 
 ENV = NavigationConfig(n_envs=4, seed=3, episode_time=2.0, render_depth=False, scene=SceneConfig(n_obstacles=0))
 
@@ -108,3 +108,19 @@ def test_dreamer_writes_a_best_checkpoint_that_flies_and_resumes_the_schedule(tm
     resumed = DreamerTrainer(dataclasses.replace(cfg, env_steps=480), run, resume=True)
     assert resumed.validator.state_dict() == trainer.validator.state_dict()
     assert load_checkpoint(run / CHECKPOINT)["validation"] == trainer.validator.state_dict()
+
+
+def test_resume_keeps_a_best_checkpoint_written_after_the_last_checkpoint(tmp_path):
+    """A call killed after a validation wrote ``best.pt`` but before its next checkpoint: the resumed validator's
+    bar is the better of the checkpoint's best and ``best.pt``'s, so a worse agent cannot overwrite it."""
+    validator = Validator(ValidationConfig(every=100), NavigationConfig(), tmp_path)
+    validator.load_state_dict({"best": [0.25, 0.1], "last_at": 100})  # no best.pt yet: the checkpoint's state
+    assert validator.best == (0.25, 0.1)
+    scores = {"success_rate": 0.5, "reward_per_step": -0.3}
+    save_checkpoint(tmp_path / BEST, {"kind": "dreamer", "validation_scores": scores})
+    validator.load_state_dict({"best": [0.25, 0.1], "last_at": 100})
+    assert validator.best == (0.5, -0.3) and validator.last_at == 100
+    validator.load_state_dict({"best": [0.75, 0.0], "last_at": 300})  # the checkpoint's bar is the higher one
+    assert validator.best == (0.75, 0.0)
+    validator.load_state_dict({"best": None, "last_at": 0})
+    assert validator.best == (0.5, -0.3)
