@@ -321,12 +321,13 @@ def _cmd_train(args: argparse.Namespace) -> int:
 def _add_eval(commands) -> None:
     p = commands.add_parser(
         "eval",
-        help="score an agent checkpoint on navigation episodes",
+        help="score an agent checkpoint (or a planner baseline) on navigation episodes",
         description="Fly --episodes episodes (one per env, mean actions) with the agent of CHECKPOINT and print "
         "JSON: success / collision / time-out / out-of-arena rates, mean and peak speed, path length, completion "
-        "time. With --plot, also fly 4 episodes and draw their trajectories.",
+        "time. With --plot, also fly 4 episodes and draw their trajectories. CHECKPOINT planner:privileged or "
+        "planner:depth flies a planner baseline (docs/planners.md) on the default env with the scene arguments.",
     )
-    p.add_argument("checkpoint", metavar="CHECKPOINT")
+    p.add_argument("checkpoint", metavar="CHECKPOINT", help="a checkpoint, or planner:privileged / planner:depth")
     _add_latent_argument(p)
     _add_scene_arguments(p)
     p.set_defaults(func=_cmd_eval)
@@ -403,9 +404,28 @@ def eval_env_config(env, args: argparse.Namespace):
 def _cmd_eval(args: argparse.Namespace) -> int:
     from mad.algos.checkpoints import load_agent
 
+    if args.checkpoint.startswith("planner:"):
+        from mad.envs.navigation import NavigationConfig
+
+        if args.latent:
+            raise ValueError(f"--latent applies to agents on a world model, not to {args.checkpoint}")
+        policy, source = _planner(args.checkpoint)
+        return _score(policy, eval_env_config(NavigationConfig(), args), args, source)
     policy, cfg = load_agent(args.checkpoint, args.device, latent=args.latent)
     source = {"checkpoint": args.checkpoint, **({"latent": args.latent} if args.latent else {})}
     return _score(policy, eval_env_config(cfg.env, args), args, source)
+
+
+def _planner(method: str):
+    """The ``env -> policy`` factory of ``planner:NAME`` and the source fields its JSON records."""
+    from mad.config import to_dict
+    from mad.planners.policies import PLANNERS, make_planner
+    from mad.planners.primitives import PlannerConfig
+
+    name = method.removeprefix("planner:")
+    if name not in PLANNERS:
+        raise ValueError(f"{method}: no such planner; choose planner:{' or planner:'.join(PLANNERS)}")
+    return make_planner(name), {"planner": name, "planner_config": to_dict(PlannerConfig())}
 
 
 def _score(policy, env_cfg, args: argparse.Namespace, source: dict) -> int:
@@ -619,11 +639,8 @@ def _bench_methods(args: argparse.Namespace) -> list:
     from pathlib import Path
 
     from mad.algos.checkpoints import DEPTH_AGENTS, load_agent, load_run
-    from mad.config import to_dict
     from mad.envs.navigation import NavigationConfig
     from mad.eval.benchmarks import Method
-    from mad.planners.policies import PLANNERS, make_planner
-    from mad.planners.primitives import PlannerConfig
 
     planners = [m.removeprefix("planner:") if m.startswith("planner:") else None for m in args.methods]
     names = args.name or [
@@ -635,10 +652,8 @@ def _bench_methods(args: argparse.Namespace) -> list:
     methods = []
     for name, planner, path in zip(names, planners, args.methods, strict=True):
         if planner is not None:
-            if planner not in PLANNERS:
-                raise ValueError(f"{path}: no such planner; choose planner:{' or planner:'.join(PLANNERS)}")
-            source = {"planner": planner, "planner_config": to_dict(PlannerConfig())}
-            methods.append(Method(name, make_planner(planner), NavigationConfig(), source))
+            policy, source = _planner(path)
+            methods.append(Method(name, policy, NavigationConfig(), source))
             continue
         latent = args.latent if load_run(path)[0]["kind"] not in DEPTH_AGENTS else None
         policy, cfg = load_agent(path, latent=latent)

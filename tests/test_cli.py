@@ -1,4 +1,5 @@
-"""The ``mad`` command line: rollout, viz rollout and viz grid end to end, and clean exit-code-2 errors."""
+"""The ``mad`` command line: rollout, viz rollout and viz grid end to end, planner evaluation, and clean
+exit-code-2 errors."""
 
 from __future__ import annotations
 
@@ -159,3 +160,19 @@ def test_usage_errors(capsys):
 def test_exit_status_of_module():
     result = subprocess.run([sys.executable, "-m", "mad.cli", "rollout"], capture_output=True, text=True, timeout=60)
     assert result.returncode == 2 and "--out" in result.stderr
+
+
+def test_eval_flies_a_planner_baseline(tmp_path, capsys):
+    """``mad eval planner:NAME`` scores a planner on the eval protocol: the privileged planner (true distances)
+    crosses a sparse forest at 5 m/s in every episode (it succeeded in all of docs/planners.md's tuning flights)."""
+    out = tmp_path / "planner.json"
+    argv = ["eval", "planner:privileged", "--scene", "forest", "--sparsity", "30", "--max-speed", "5"]
+    assert main([*argv, "--episodes", "2", "--out", str(out)]) == 0
+    scores = json.loads(out.read_text())
+    assert scores["planner"] == "privileged" and scores["scene"] == "forest" and scores["episodes"] == 2
+    assert scores["success_rate"] == 1.0 and scores["max_speed"] == [5.0, 5.0]
+    capsys.readouterr()
+    assert main(["eval", "planner:nope"]) == 2
+    assert "choose planner:privileged or planner:depth" in capsys.readouterr().err
+    assert main(["eval", "planner:depth", "--latent", "mode"]) == 2
+    assert "--latent applies to agents on a world model" in capsys.readouterr().err
