@@ -142,6 +142,12 @@ ROWS = [  # folder, note shown beside it (the README's order)
         "preset's default run since; latent mode; sampled",
     ),
     (
+        "mad-dreamer-cpu-replay1m-s0-120min",
+        "seed 0 of the whole-run replay resumed to the 1 M env-step budget: the final checkpoint (`best.pt` stayed the "
+        "first hour's); latent mode; sampled",
+    ),
+    ("mad-dreamer-cpu-replay1m-s1-120min", "the same, seed 1, to 120 minutes; latent mode; sampled"),
+    (
         "mad-dreamer-cpu-replay1m-rmix30-s0",
         "the whole-run replay with `agent.reinforce_mix=0.3`, seed 0; `best.pt` (375 k env steps, 4,150 updates); "
         "latent mode; sampled",
