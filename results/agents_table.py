@@ -148,6 +148,12 @@ ROWS = [  # folder, note shown beside it (the README's order)
     ),
     ("mad-dreamer-cpu-replay1m-s1-120min", "the same, seed 1, to 120 minutes; latent mode; sampled"),
     (
+        "mad-dreamer-cpu-val64-s0",
+        "the default with `validation.episodes=64` (trains exactly as seed 0 above; only the pick differs); `best.pt` "
+        "(275 k env steps); latent mode; sampled",
+    ),
+    ("mad-dreamer-cpu-val64-s2", "the same, seed 2; `best.pt` (225 k env steps); latent mode; sampled"),
+    (
         "mad-dreamer-cpu-replay1m-rmix30-s0",
         "the whole-run replay with `agent.reinforce_mix=0.3`, seed 0; `best.pt` (375 k env steps, 4,150 updates); "
         "latent mode; sampled",
