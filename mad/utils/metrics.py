@@ -77,10 +77,7 @@ def _keep_records_through(path: Path, step: int) -> None:
     """Rewrite ``path`` (atomically) with only its records logged at or before ``step``; torn lines go too."""
     if not path.is_file():
         return
-    records = read_metrics(path)
-    kept = [record for record in records if record.get("step", 0) <= step]
-    if len(kept) == len(path.read_text().splitlines()):
-        return
+    kept = [record for record in read_metrics(path) if record.get("step", 0) <= step]
     temporary = path.with_name(path.name + ".tmp")
     temporary.write_text("".join(json.dumps(record) + "\n" for record in kept))
     os.replace(temporary, path)
