@@ -92,6 +92,11 @@ class DreamerTrainer(WorldModelTrainer):
             self.model.train()
             self.agent.train()
 
+    def optimizers(self) -> list[tuple[torch.optim.Optimizer, float]]:
+        agent = self.cfg.agent
+        own = [(self.agent.actor_optimizer, agent.actor_lr), (self.agent.critic_optimizer, agent.critic_lr)]
+        return super().optimizers() + own
+
     def parameter_counts(self) -> dict[str, int]:
         counts = {f"world_model/{k}": v for k, v in super().parameter_counts().items()}
         for name in ("actor", "critic"):

@@ -35,6 +35,7 @@ from mad.algos.run import (
     save_replay,
     save_run_checkpoint,
 )
+from mad.algos.schedule import LearningRateDecay, set_learning_rates
 from mad.config import ConfigError, check_choice, check_range, to_dict
 from mad.envs.curriculum import CurriculumConfig
 from mad.envs.navigation import PROPRIOCEPTION_DIM, NavigationConfig, NavigationEnv
@@ -70,6 +71,7 @@ class WorldModelTrainConfig:
     save_replay: bool = True  # write the replay beside checkpoints (resume without losing data)
     tensorboard: bool = True
     init_from: str = ""  # a checkpoint whose world-model weights start this run (counters, optimiser start fresh)
+    lr_decay: LearningRateDecay = field(default_factory=LearningRateDecay)  # every optimiser's rate by env step
 
     BEHAVIOURS: ClassVar[tuple[str, ...]] = POLICIES
 
@@ -259,6 +261,10 @@ class WorldModelTrainer:
         """The trained modules by checkpoint entry (their parameters start equal on every rank)."""
         return {"model": self.model}
 
+    def optimizers(self) -> list[tuple[torch.optim.Optimizer, float]]:
+        """Every optimiser of the run with its configured learning rate (what ``lr_decay`` scales)."""
+        return [(self.optimizer, self.cfg.model.lr)]
+
     def behaviour_policy(self, seed: int) -> Policy:
         """The policy that collects the training data (a scripted one here; agents override this)."""
         return make_policy(self.cfg.behaviour, self.env, seed=seed)
@@ -357,12 +363,16 @@ class WorldModelTrainer:
                     self.collector.step()
                     self.env_steps += cfg.env.n_envs  # (all ranks)
                     bar.update(cfg.env.n_envs)
-                    for _ in range(max(0, self.updates_due())):
+                    updates_due = self.updates_due()
+                    if updates_due > 0:
+                        set_learning_rates(self.optimizers(), cfg.lr_decay.factor(self.env_steps))
+                    for _ in range(max(0, updates_due)):
                         pending.append(self.update())
                         if self.updates % cfg.log_every == 0:
                             record = {k: torch.stack([m[k] for m in pending]).mean() for k in pending[0]}
                             record.update(self.collector.pop_stats())
                             record.update(clock.throughput(self.env_steps, self.updates))
+                            record["lr_factor"] = cfg.lr_decay.factor(self.env_steps)
                             logged = self.logger.log(self.env_steps, record)
                             bar.set_postfix(progress_postfix(logged, self.updates))
                             pending = []
