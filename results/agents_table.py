@@ -158,6 +158,12 @@ ROWS = [  # folder, note shown beside it (the README's order)
         "the whole-run replay with `agent.reinforce_mix=0.3`, seed 0; `best.pt` (375 k env steps, 4,150 updates); "
         "latent mode; sampled",
     ),
+    (
+        "mad-dreamer-cpu-raise80-s0",
+        "the default with `env.curriculum.raise_above=0.8`, stopped at 225 k env steps (the curriculum never left "
+        "difficulty 0); `best.pt` (175 k); latent mode; sampled",
+    ),
+    ("mad-dreamer-cpu-raise80-s1", "the same, seed 1; `best.pt` (150 k); latent mode; sampled"),
 ]
 OUTCOMES = ("success_rate", "collision_rate", "out_of_arena_rate", "time_out_rate")
 
