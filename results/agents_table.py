@@ -164,6 +164,12 @@ ROWS = [  # folder, note shown beside it (the README's order)
         "difficulty 0); `best.pt` (175 k); latent mode; sampled",
     ),
     ("mad-dreamer-cpu-raise80-s1", "the same, seed 1; `best.pt` (150 k); latent mode; sampled"),
+    (
+        "mad-dreamer-cpu-lrdecay-s0",
+        "the default with every learning rate decayed to a tenth over 200-400 k env steps (`lr_decay.*`; 80 minutes, "
+        "the first ~50 beside a CI run); `best.pt` (325 k); latent mode; sampled",
+    ),
+    ("mad-dreamer-cpu-lrdecay-s1", "the same, seed 1; `best.pt` (325 k); latent mode; sampled"),
 ]
 OUTCOMES = ("success_rate", "collision_rate", "out_of_arena_rate", "time_out_rate")
 
