@@ -170,6 +170,10 @@ ROWS = [  # folder, note shown beside it (the README's order)
         "the first ~50 beside a CI run); `best.pt` (325 k); latent mode; sampled",
     ),
     ("mad-dreamer-cpu-lrdecay-s1", "the same, seed 1; `best.pt` (325 k); latent mode; sampled"),
+    (
+        "mad-dreamer-cpu-lrdecay-s2",
+        "the same, seed 2, to 400 k env steps alone; `best.pt` (200 k); latent mode; sampled",
+    ),
 ]
 OUTCOMES = ("success_rate", "collision_rate", "out_of_arena_rate", "time_out_rate")
 
