@@ -364,15 +364,16 @@ class WorldModelTrainer:
                     self.env_steps += cfg.env.n_envs  # (all ranks)
                     bar.update(cfg.env.n_envs)
                     updates_due = self.updates_due()
+                    lr_factor = cfg.lr_decay.factor(self.env_steps)
                     if updates_due > 0:
-                        set_learning_rates(self.optimizers(), cfg.lr_decay.factor(self.env_steps))
-                    for _ in range(max(0, updates_due)):
+                        set_learning_rates(self.optimizers(), lr_factor)
+                    for _ in range(updates_due):
                         pending.append(self.update())
                         if self.updates % cfg.log_every == 0:
                             record = {k: torch.stack([m[k] for m in pending]).mean() for k in pending[0]}
                             record.update(self.collector.pop_stats())
                             record.update(clock.throughput(self.env_steps, self.updates))
-                            record["lr_factor"] = cfg.lr_decay.factor(self.env_steps)
+                            record["lr_factor"] = lr_factor
                             logged = self.logger.log(self.env_steps, record)
                             bar.set_postfix(progress_postfix(logged, self.updates))
                             pending = []

@@ -71,10 +71,9 @@ def test_trainer_decays_every_optimiser_and_resumes_on_schedule(tmp_path):
     resumed.train(progress=False)
     factor = resumed.cfg.lr_decay.factor(resumed.env_steps)
     assert 0.5 < factor < 1.0
-    rates = _rates(resumed)
-    assert (
-        max(abs(r - factor * c) / c for r, c in zip(rates, configured, strict=True)) < 0.05
-    )  # (set at the last vector step that updated)
+    # (set at the last vector step that updated, a few env steps before the end)
+    worst = max(abs(rate - factor * c) / c for rate, c in zip(_rates(resumed), configured, strict=True))
+    assert worst < 0.05
 
 
 def test_no_decay_keeps_the_configured_rates(tmp_path):
