@@ -390,7 +390,7 @@ def eval_env_config(env, args: argparse.Namespace):
     if args.side_margin is not None:
         scene = dataclasses.replace(scene, side_margin=args.side_margin)
     if args.side_walls is not None:
-        scene = dataclasses.replace(scene, side_walls=args.side_walls == "on")
+        scene = scene.with_side_walls(args.side_walls == "on")
     max_speed = env.max_speed if args.max_speed is None else (args.max_speed, args.max_speed)
     rule = env.success_rule if args.success_rule is None else args.success_rule
     from mad.envs.curriculum import CurriculumConfig

@@ -53,7 +53,7 @@ class Validator:
         self.cfg, self.run_dir = cfg, Path(run_dir)
         scene = env_cfg.scene
         if cfg.side_walls is not None:
-            scene = dataclasses.replace(scene, side_walls=cfg.side_walls)
+            scene = scene.with_side_walls(cfg.side_walls)
         self.env_cfg = dataclasses.replace(
             env_cfg, scene=scene, seed=env_cfg.seed + VALIDATION_SEED_OFFSET, grid_maps=False, differentiable=False
         )

@@ -14,7 +14,8 @@ ground at z = 0, start near the origin and the target along +x):
 - ``side_walls`` (cluttered / forest, an option beyond the paper): two 0.2 m boxes along the arena's long sides,
   from the ground to the ceiling, so that drifting sideways ends in a wall the camera and the maps see (a
   collision) instead of at an invisible arena limit (an exit). Walls (these and the corridor's) are never thinned
-  by a curriculum's ``obstacle_fraction``.
+  by a curriculum's ``obstacle_fraction``. With ``side_walls_probability`` < 1 each scene has both walls with that
+  probability and none otherwise, so that a policy trained on the mixture meets the open arena too.
 - ``walkers`` (any kind, an option beyond the paper's static training scenes; the paper's moving pedestrians):
   vertical cylinders (radius ``walker_radius``, height ``walker_height``: they reach above the flight heights)
   that walk at ``walker_speed`` through the space between start and target, half of them straight across it
@@ -61,6 +62,7 @@ class SceneConfig:
     flight_height: tuple[float, float] = (1.0, 3.0)  # start / target height range (m)
     ceiling: float = 8.0  # arena top for cluttered / forest (m); leaving the arena terminates
     side_walls: bool = False  # cluttered / forest: visible walls just inside the arena's lateral limits
+    side_walls_probability: float = 1.0  # with side_walls: the chance that a scene has its two walls (else none)
     walkers: int = 0  # moving cylinders (the last cylinders of the scene)
     walker_speed: tuple[float, float] = (0.5, 1.5)  # m/s
     walker_radius: tuple[float, float] = (0.25, 0.35)  # m
@@ -77,6 +79,7 @@ class SceneConfig:
         check_range("scene.clearance", self.clearance, 0.0, 10.0)
         check_interval("scene.flight_height", self.flight_height, 0.3, 100.0)
         check_range("scene.ceiling", self.ceiling, self.flight_height[1] + 0.5, 1000.0)
+        check_range("scene.side_walls_probability", self.side_walls_probability, 0.0, 1.0)
         check_range("scene.walkers", self.walkers, 0, 256)
         check_interval("scene.walker_speed", self.walker_speed, 0.0, 20.0)
         check_interval("scene.walker_radius", self.walker_radius, 0.05, 2.0)
@@ -85,6 +88,10 @@ class SceneConfig:
             raise ConfigError("scene.side_walls applies to cluttered and forest scenes (the corridor has its walls)")
         if self.kind == "forest" and math.sqrt(self.sparsity) < 2 * self.tree_radius[1] + 0.2:
             raise ConfigError(f"scene.sparsity={self.sparsity} is too dense for trees of radius {self.tree_radius[1]}")
+
+    def with_side_walls(self, on: bool) -> SceneConfig:
+        """This scene with side walls in every episode (``on``) or in none: an evaluation's fixed condition."""
+        return dataclasses.replace(self, side_walls=on, side_walls_probability=1.0)
 
 
 @dataclass
@@ -215,7 +222,10 @@ def generate_scene(
     if cfg.kind == "corridor":
         scene.boxes = _with_walls(scene.boxes, *_corridor_walls(n, device))
     elif cfg.side_walls:
-        scene.boxes = _with_walls(scene.boxes, *_side_walls(scene))
+        present = None  # [n] which scenes get walls; every one unless a probability is set (no draw then)
+        if cfg.side_walls_probability < 1.0:
+            present = torch.rand(n, generator=generator, device=device) < cfg.side_walls_probability
+        scene.boxes = _with_walls(scene.boxes, *_side_walls(scene), present)
     if cfg.walkers:
         scene = _with_walkers(scene, cfg, sampler)
     return scene
@@ -286,15 +296,19 @@ def _side_walls(scene: Scene) -> tuple[Tensor, Tensor]:
     return torch.stack(centers, 1), torch.stack(halves, 1)
 
 
-def _with_walls(boxes: Boxes, center: Tensor, half_extent: Tensor) -> Boxes:
-    """``boxes`` followed by axis-aligned walls (``center``, ``half_extent``: [n, W, 3]), always present."""
+def _with_walls(boxes: Boxes, center: Tensor, half_extent: Tensor, present: Tensor | None = None) -> Boxes:
+    """``boxes`` followed by axis-aligned walls (``center``, ``half_extent``: [n, W, 3]), present in the scenes
+    where ``present`` [n] holds (all when None)."""
     n, n_walls = center.shape[:2]
     eye = torch.eye(3, device=center.device).expand(n, n_walls, 3, 3)
+    mask = torch.ones(n, n_walls, dtype=torch.bool, device=center.device)
+    if present is not None:
+        mask &= present[:, None]
     return Boxes(
         torch.cat([boxes.center, center], 1),
         torch.cat([boxes.half_extent, half_extent], 1),
         torch.cat([boxes.rotation, eye], 1),
-        torch.cat([boxes.mask, torch.ones(n, n_walls, dtype=torch.bool, device=center.device)], 1),
+        torch.cat([boxes.mask, mask], 1),
     )
 
 

@@ -69,11 +69,16 @@ def test_validation_leaves_the_callers_random_streams_alone(tmp_path):
 
 
 def test_validation_scenes_take_the_side_walls_asked_for(tmp_path):
-    """Null keeps the training scene's walls; true / false put them in or take them out, and only them."""
-    walled = dataclasses.replace(ENV, scene=SceneConfig(n_obstacles=0, side_walls=True, side_margin=0.0))
-    for side_walls, expected in ((None, True), (False, False), (True, True)):
+    """Null keeps the training scene's walls (and their probability); true / false put them in every validation
+    scene or in none, and change nothing else."""
+    scene = SceneConfig(n_obstacles=0, side_walls=True, side_walls_probability=0.5, side_margin=0.0)
+    walled = dataclasses.replace(ENV, scene=scene)
+    for side_walls, expected in ((None, (True, 0.5)), (False, (False, 1.0)), (True, (True, 1.0))):
         validator = Validator(ValidationConfig(every=1, side_walls=side_walls), walled, tmp_path)
-        assert validator.env_cfg.scene == dataclasses.replace(walled.scene, side_walls=expected)
+        walls, probability = expected
+        assert validator.env_cfg.scene == dataclasses.replace(
+            scene, side_walls=walls, side_walls_probability=probability
+        )
 
 
 @pytest.mark.parametrize("field, value", [("every", -1), ("episodes", 0), ("side_walls", "off")])

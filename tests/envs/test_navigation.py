@@ -341,6 +341,30 @@ def test_side_walls_fill_the_arena_edges_and_survive_thinning(kind):
         generate_scene(cfg, 1, torch.Generator(), CPU, obstacle_fraction=1.5)
 
 
+@pytest.mark.parametrize("probability", [0.0, 0.3, 0.8])
+def test_side_walls_probability_walls_a_share_of_the_scenes(probability):
+    """``side_walls_probability``: each scene has both walls or neither, walled in a share of the scenes within
+    binomial bounds (4.5 sigma of 400), with the obstacles of the always-walled scene; probability 1 draws nothing
+    (the generator ends where the default's does); an evaluation's fixed condition resets it to 1."""
+    n = 400
+    cfg = SceneConfig(side_margin=0.0, side_walls=True, side_walls_probability=probability)
+    generator, always_generator = torch.Generator().manual_seed(3), torch.Generator().manual_seed(3)
+    scene = generate_scene(cfg, n, generator, CPU)
+    always = generate_scene(dataclasses.replace(cfg, side_walls_probability=1.0), n, always_generator, CPU)
+    walls = scene.boxes.mask[:, -2:]
+    assert torch.equal(walls[:, 0], walls[:, 1])
+    share = walls[:, 0].float().mean().item()
+    assert abs(share - probability) <= 4.5 * math.sqrt(probability * (1 - probability) / n) + 1e-9
+    assert torch.equal(scene.boxes.mask[:, :-2], always.boxes.mask[:, :-2])
+    assert torch.equal(scene.boxes.center, always.boxes.center) and always.boxes.mask[:, -2:].all()
+    default_generator = torch.Generator().manual_seed(3)
+    generate_scene(SceneConfig(side_margin=0.0, side_walls=True), n, default_generator, CPU)
+    assert torch.equal(always_generator.get_state(), default_generator.get_state())
+    assert cfg.with_side_walls(True).side_walls_probability == 1.0 and not cfg.with_side_walls(False).side_walls
+    with pytest.raises(ConfigError, match=r"scene\.side_walls_probability"):
+        SceneConfig(side_walls=True, side_walls_probability=1.5)
+
+
 def test_side_walls_turn_a_sideways_drift_into_a_collision():
     """Flying sideways out of a margin-free cluttered arena ends out of the arena without walls and in a collision
     with them, on the same seeded episode."""
