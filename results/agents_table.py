@@ -174,6 +174,16 @@ ROWS = [  # folder, note shown beside it (the README's order)
         "mad-dreamer-cpu-lrdecay-s2",
         "the same, seed 2, to 400 k env steps alone; `best.pt` (200 k); latent mode; sampled",
     ),
+    (
+        "mad-dreamer-cpu-nowalls-s0",
+        "the default without the training walls (`env.scene.side_walls=false`), to 500 k env steps; `best.pt` "
+        "(200 k); latent mode; sampled",
+    ),
+    (
+        "mad-dreamer-cpu-walls50-s0",
+        "the default with walls in half the scenes (`env.scene.side_walls_probability=0.5`), to 500 k env steps; "
+        "`best.pt` (500 k); latent mode; sampled",
+    ),
 ]
 OUTCOMES = ("success_rate", "collision_rate", "out_of_arena_rate", "time_out_rate")
 
