@@ -38,7 +38,9 @@ def _toward_target(env):
 def test_schedule_and_best_only_on_improvement(tmp_path):
     validator = Validator(ValidationConfig(every=100, episodes=4), ENV, tmp_path)
     assert not ValidationConfig().every and not Validator(ValidationConfig(), ENV, tmp_path).due(10**9)
-    assert validator.env_cfg.seed == ENV.seed + VALIDATION_SEED_OFFSET and not validator.env_cfg.grid_maps
+    assert list(validator.env_cfgs) == ["cluttered"]
+    (validation_env,) = validator.env_cfgs.values()
+    assert validation_env.seed == ENV.seed + VALIDATION_SEED_OFFSET and not validation_env.grid_maps
     assert not validator.due(99) and validator.due(100)
     hover = validator.validate(100, lambda env: make_policy("hover", env), lambda: {"kind": "test", "agent": 1})
     assert hover["validation/improved"] == 1.0 and not validator.due(150) and validator.due(200)
@@ -46,8 +48,8 @@ def test_schedule_and_best_only_on_improvement(tmp_path):
     again = validator.validate(200, lambda env: make_policy("hover", env), lambda: {"kind": "test", "agent": 2})
     assert again["validation/improved"] == 0.0 and load_checkpoint(tmp_path / BEST)["agent"] == 1  # a tie: kept
     better = validator.validate(300, _toward_target, lambda: {"kind": "test", "agent": 3})
-    expected = evaluate_policy(validator.env_cfg, _toward_target, 4)
-    assert rank(expected) > rank(evaluate_policy(validator.env_cfg, lambda env: make_policy("hover", env), 4))
+    expected = evaluate_policy(validation_env, _toward_target, 4)
+    assert rank(expected) > rank(evaluate_policy(validation_env, lambda env: make_policy("hover", env), 4))
     assert better["validation/improved"] == 1.0 and better["validation/reward_per_step"] == expected["reward_per_step"]
     saved = load_checkpoint(tmp_path / BEST)
     assert saved["agent"] == 3
@@ -76,9 +78,37 @@ def test_validation_scenes_take_the_side_walls_asked_for(tmp_path):
     for side_walls, expected in ((None, (True, 0.5)), (False, (False, 1.0)), (True, (True, 1.0))):
         validator = Validator(ValidationConfig(every=1, side_walls=side_walls), walled, tmp_path)
         walls, probability = expected
-        assert validator.env_cfg.scene == dataclasses.replace(
+        assert validator.env_cfgs["cluttered"].scene == dataclasses.replace(
             scene, side_walls=walls, side_walls_probability=probability
         )
+
+
+def test_validation_on_several_scene_kinds_ranks_the_pooled_flights(tmp_path):
+    """``validation.scenes``: each listed kind is flown ``episodes`` times with the training scene's other settings
+    (the corridor without side walls); the rank is that of all flights pooled, so the success rate is the mean of
+    the kinds' own evaluations, each of which is logged."""
+    walled = dataclasses.replace(ENV, scene=SceneConfig(n_obstacles=0, side_walls=True, side_margin=0.0))
+    cfg = ValidationConfig(every=1, episodes=4, side_walls=False, scenes=("cluttered", "forest", "corridor"))
+    validator = Validator(cfg, walled, tmp_path)
+    assert list(validator.env_cfgs) == ["cluttered", "forest", "corridor"]
+    for kind, env in validator.env_cfgs.items():
+        assert env.scene == dataclasses.replace(walled.scene, kind=kind, side_walls=False)
+        assert env.seed == ENV.seed + VALIDATION_SEED_OFFSET
+    logged = validator.validate(1, _toward_target, lambda: {"kind": "test"})
+    alone = {kind: evaluate_policy(env, _toward_target, 4) for kind, env in validator.env_cfgs.items()}
+    for kind, scores in alone.items():
+        assert logged[f"validation/{kind}/success_rate"] == scores["success_rate"]
+    mean = sum(scores["success_rate"] for scores in alone.values()) / 3
+    assert logged["validation/success_rate"] == pytest.approx(mean)
+    per_step = sum(scores["reward_per_step"] for scores in alone.values()) / 3
+    assert validator.best == pytest.approx((mean, per_step))
+    assert load_checkpoint(tmp_path / BEST)["validation_scores"]["episodes"] == 12
+
+
+@pytest.mark.parametrize("scenes", [["desert"], ["forest", "forest"]])
+def test_bad_validation_scenes_name_the_field(scenes):
+    with pytest.raises(ConfigError, match=r"validation\.scenes"):
+        load_config(ValidationConfig, None, [f"scenes={scenes}"])
 
 
 @pytest.mark.parametrize("field, value", [("every", -1), ("episodes", 0), ("side_walls", "off")])
