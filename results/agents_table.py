@@ -184,6 +184,12 @@ ROWS = [  # folder, note shown beside it (the README's order)
         "the default with walls in half the scenes (`env.scene.side_walls_probability=0.5`), to 500 k env steps; "
         "`best.pt` (500 k); latent mode; sampled",
     ),
+    (
+        "mad-dreamer-cpu-horizon8-s0",
+        "the default with `agent.horizon=8`, stopped at 206 k env steps (no validation arrival); `best.pt` (200 k); "
+        "latent mode",
+    ),
+    ("mad-dreamer-cpu-horizon8-s1", "the same, seed 1; `best.pt` (200 k); latent mode"),
 ]
 OUTCOMES = ("success_rate", "collision_rate", "out_of_arena_rate", "time_out_rate")
 
