@@ -83,9 +83,10 @@ class Validator:
     ) -> dict[str, float]:
         """Fly the validation episodes with ``policy`` (a factory ``env -> policy``, as ``mad eval`` takes); if
         they rank above the best so far, ``payload()`` is written to ``best.pt``. Returns the metrics to log. The
-        caller's RNG streams are untouched (:func:`evaluate_policy` seeds its own)."""
+        caller's RNG streams are untouched (:func:`fly_episodes` seeds its own)."""
         records = {kind: fly_episodes(env, policy, self.cfg.episodes).records for kind, env in self.env_cfgs.items()}
-        scores = episode_scores({key: torch.cat([r[key] for r in records.values()]) for key in _shared(records)})
+        fields = next(iter(records.values()))  # every kind's flights carry the same record fields
+        scores = episode_scores({key: torch.cat([r[key] for r in records.values()]) for key in fields})
         self.last_at = env_steps
         improved = self.best is None or rank(scores) > self.best
         if improved:
@@ -95,7 +96,7 @@ class Validator:
         logged = {**{f"validation/{k}": scores[k] for k in keys}, "validation/improved": float(improved)}
         if len(records) > 1:
             for kind, flights in records.items():
-                logged[f"validation/{kind}/success_rate"] = float(flights["success"].float().mean())
+                logged[f"validation/{kind}/success_rate"] = episode_scores(flights)["success_rate"]
         return logged
 
     def state_dict(self) -> dict:
@@ -119,9 +120,3 @@ def _with_kind(env_cfg: NavigationConfig, kind: str) -> NavigationConfig:
     if kind == "corridor":
         scene = scene.with_side_walls(False)
     return dataclasses.replace(env_cfg, scene=scene)
-
-
-def _shared(records: dict[str, dict[str, torch.Tensor]]) -> list[str]:
-    """The record fields every scene's flights carry (all of them, for static scenes)."""
-    fields = [set(r) for r in records.values()]
-    return sorted(set.intersection(*fields))
