@@ -515,7 +515,8 @@ def _add_eval_wm(commands) -> None:
         help="reconstruction and open-loop prediction scores of a world-model checkpoint",
         description="Collect held-out episodes (seed + 2000) with the run's behaviour policy and print JSON: "
         "posterior reconstruction scores and open-loop prior rollouts k = 1..horizon after a context, with "
-        "trivial baselines (mad/models/reconstruction.py).",
+        "trivial baselines, and the predicted termination probability and reward at each termination from k steps "
+        "before it (mad/models/reconstruction.py).",
     )
     p.add_argument("checkpoint", metavar="CHECKPOINT", help="checkpoint.pt of a 'mad train-wm' run")
     p.add_argument("--scene", metavar="{" + ",".join(SCENES) + "}", help="scene kind (default: the run's)")

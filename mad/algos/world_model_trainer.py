@@ -336,6 +336,9 @@ class WorldModelTrainer:
         for row in scores["prior"]:
             if row["k"] in (1, 4, 8, 16):
                 flat.update({f"eval/prior_k{row['k']}/{k}": v for k, v in row.items() if k != "k"})
+        for row in scores["termination"]["prior"]:  # how far ahead imagination sees the held-out crashes
+            if row["k"] in (1, 8, 16):
+                flat.update({f"eval/termination_k{row['k']}/{k}": v for k, v in row.items() if k != "k"})
         if self.model.sensory_head is not None:
             response = action_response(self.model, dataclasses.replace(self.cfg.env, seed=self.cfg.seed + 3000))
             flat.update({f"eval/action_response/gain_{axis}": row["gain"] for axis, row in response.items()})

@@ -14,6 +14,8 @@ such a step (the recorded actions; starts every ``stride`` steps where the episo
 - velocity error norm (m/s) and up-vector cosine similarity of the sensory decoder;
 - depth mean absolute error (m) where a depth decoder exists;
 
+and how far ahead the prior foresees an episode's end (:func:`termination_foresight`: the predicted termination
+probability and reward at each termination from k steps before it, against the ordinary rollouts' predictions);
 and the same map scores for trivial predictors, so that a number means something: all-free occupancy (F1 0), the
 best constant maps, and the last observed frame's true maps (the previous step's for the posterior, the last
 context step's for the prior; a strong reference, since the maps change little per step: the ceiling). Where the
@@ -188,17 +190,98 @@ def score_world_model(
         start = index(posterior, (start_rows, start_steps))
         imagined = model.rssm.imagine(start, sequences["action"][start_rows[:, None], future], sample=False)
         last = {key: sequences[key][start_rows, start_steps] for key in maps}
-        rollout = []
+        rollout, elsewhere = [], []  # elsewhere: the termination probabilities of these rollouts, per k [R]
         for k in range(1, horizon + 1):
             truth = {key: value[start_rows, future[:, k - 1]] for key, value in sequences.items()}
-            scores = _decoded_scores(model, model.decode(imagined.feature[:, k - 1]), truth)
+            decoded = model.decode(imagined.feature[:, k - 1])
+            elsewhere.append(1.0 - decoded["continuation"])
+            scores = _decoded_scores(model, decoded, truth)
             if last:
                 scores.update({f"baseline/{n}": v for n, v in _baselines(truth, last).items()})
             rollout.append({"k": k, **scores})
         result["prior"] = rollout
+        result["termination"] = termination_foresight(
+            model, sequences, posterior, is_first, context, horizon, elsewhere
+        )
         return result
     finally:
         model.train(was_training)
+
+
+def termination_foresight(
+    model: WorldModel,
+    sequences: dict[str, Tensor],
+    posterior,
+    is_first: Tensor,
+    context: int,
+    horizon: int,
+    elsewhere: list[Tensor],
+) -> dict:
+    """Whether imagination sees a crash coming (what an actor trained in it must learn to avoid): for every
+    termination (``continuation`` false) of ``sequences`` [B, L] and k = 1 .. ``horizon``, the prior rolled k steps
+    on the recorded actions from the posterior k steps before it (a start at least ``context - 1`` entries into the
+    episode, as the ordinary rollouts), read at the terminal entry. Per k: the terminations scored, the mean
+    predicted termination probability (1 - continuation) there and ``elsewhere[k - 1]``'s (the ordinary rollouts,
+    none of which end within the horizon), the AUC of the two (0.5: no foresight, 1: every termination ranked
+    above every ordinary step) and the mean predicted and true reward at the terminations. ``posterior``: the
+    same for the posterior's own reading of the terminal entry (which sees the final observation) against its reading
+    of the non-terminal entries."""
+    since = steps_into_episode(is_first)
+    rows, ends = (~sequences["continuation"].bool()).nonzero(as_tuple=True)
+    if rows.numel() == 0:
+        return {"terminations": 0, "posterior": {}, "prior": []}
+    heads = ("continuation", "reward")
+    own = model.decode(posterior.feature[rows, ends], heads)
+    ordinary = sequences["continuation"].bool() & (since >= context - 1)
+    own_elsewhere = 1.0 - model.decode(posterior.feature[ordinary], ("continuation",))["continuation"]
+    result = {
+        "terminations": int(rows.numel()),
+        "posterior": _termination_scores(own, sequences["reward"][rows, ends], own_elsewhere),
+        "prior": [],
+    }
+    offsets = torch.arange(1, horizon + 1, device=ends.device)
+    k = offsets.repeat(rows.numel())  # every (termination, k) pair [N K]
+    rows, ends = rows.repeat_interleave(horizon), ends.repeat_interleave(horizon)
+    keep = since[rows, ends] - k >= context - 1  # the start lies in the episode, context - 1 entries into it
+    rows, ends, k = rows[keep], ends[keep], k[keep]
+    if rows.numel() == 0:
+        return result
+    starts = ends - k
+    future = (starts[:, None] + offsets).clamp_max(is_first.shape[1] - 1)  # [M, K] (read only up to the end)
+    actions = sequences["action"][rows[:, None], future]
+    imagined = model.rssm.imagine(index(posterior, (rows, starts)), actions, sample=False)
+    at_end = model.decode(imagined.feature[torch.arange(rows.numel(), device=rows.device), k - 1], heads)
+    for step in range(1, horizon + 1):
+        pick = k == step
+        if pick.any():
+            picked = {name: value[pick] for name, value in at_end.items()}
+            scores = _termination_scores(picked, sequences["reward"][rows[pick], ends[pick]], elsewhere[step - 1])
+            result["prior"].append({"k": step, "terminations": int(pick.sum()), **scores})
+    return result
+
+
+def _termination_scores(decoded: dict[str, Tensor], true_reward: Tensor, elsewhere: Tensor) -> dict:
+    """The predictions ``decoded`` (continuation probability, reward [N]) at N terminations, beside the termination
+    probabilities ``elsewhere`` [R] of ordinary steps."""
+    probability = 1.0 - decoded["continuation"].float()
+    scores = {"predicted_termination": probability.mean().item()}
+    scores["predicted_termination_elsewhere"] = elsewhere.float().mean().item()
+    scores["auc"] = ranking_auc(probability, elsewhere.float())
+    if "reward" in decoded:
+        scores["predicted_reward"] = decoded["reward"].float().mean().item()
+    scores["true_reward"] = true_reward.float().mean().item()
+    return scores
+
+
+def ranking_auc(positive: Tensor, negative: Tensor) -> float:
+    """The probability that a random ``positive`` score exceeds a random ``negative`` one, ties counting half (the
+    area under the ROC curve: the Mann-Whitney U statistic from average ranks); NaN without both kinds."""
+    if positive.numel() == 0 or negative.numel() == 0:
+        return float("nan")
+    _, inverse, counts = torch.unique(torch.cat([positive, negative]).double(), return_inverse=True, return_counts=True)
+    average_rank = counts.cumsum(0).double() - (counts.double() - 1.0) / 2.0  # 1-based, shared by ties
+    p, n = positive.numel(), negative.numel()
+    return float((average_rank[inverse[:p]].sum() - p * (p + 1) / 2) / (p * n))
 
 
 def episode_windows(sequences: dict[str, Tensor], length: int) -> dict[str, Tensor]:

@@ -1,4 +1,5 @@
-"""Reconstruction scoring: episode bookkeeping against brute force, and scores of predictors with known answers."""
+"""Reconstruction scoring: episode bookkeeping against brute force, scores of predictors with known answers, and the
+termination foresight against a step-by-step rollout."""
 
 from __future__ import annotations
 
@@ -10,9 +11,13 @@ from mad.models.reconstruction import (
     average_precision,
     episode_windows,
     map_scores,
+    ranking_auc,
     rollout_starts,
     steps_into_episode,
+    termination_foresight,
 )
+from mad.models.rssm import index
+from mad.models.world_model import Spaces, WorldModel, WorldModelConfig
 
 
 def _brute_since(is_first):
@@ -89,3 +94,65 @@ def test_average_precision_matches_brute_force(seed, n):
     assert abs(average_precision(score, target, mask) - expected) < 1e-9
     if target[mask].any():
         assert average_precision(target.double() + 0.01 * score, target, mask) == 1.0
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 10_000), st.integers(1, 30), st.integers(1, 30), st.integers(1, 6))
+def test_ranking_auc_matches_every_pair(seed, n_positive, n_negative, levels):
+    g = torch.Generator().manual_seed(seed)
+    positive = torch.randint(levels, (n_positive,), generator=g).float()  # few levels: many ties
+    negative = torch.randint(levels, (n_negative,), generator=g).float()
+    pairs = [1.0 if p > n else 0.5 if p == n else 0.0 for p in positive.tolist() for n in negative.tolist()]
+    assert abs(ranking_auc(positive, negative) - sum(pairs) / len(pairs)) < 1e-9
+
+
+def test_ranking_auc_known_answers():
+    assert ranking_auc(torch.tensor([2.0, 3.0]), torch.tensor([0.0, 1.0])) == 1.0
+    assert ranking_auc(torch.tensor([0.0]), torch.tensor([1.0, 2.0])) == 0.0
+    assert ranking_auc(torch.tensor([1.0]), torch.tensor([1.0])) == 0.5
+    assert ranking_auc(torch.tensor([]), torch.tensor([1.0])) != ranking_auc(torch.tensor([]), torch.tensor([1.0]))
+
+
+def test_termination_foresight_reads_each_termination_from_k_steps_before():
+    """Two rows: row 0 ends an episode at entry 9 (the next starts at 10 and ends at 17), row 1 never ends. The
+    prior's reading at a termination equals a rollout of ``img_step`` on the recorded actions from the posterior
+    k steps before it; a termination counts for k while the start lies ``context - 1`` entries into its episode."""
+    torch.manual_seed(0)
+    spaces = Spaces(height=18, width=32, grid_shape=(4, 6, 5))
+    cfg = WorldModelConfig(deter=16, groups=4, classes=4, units=16, layers=1, cnn_channels=4, embed=16)
+    model = WorldModel(cfg, spaces).eval()
+    b, length, context, horizon = 2, 20, 3, 6
+    sequences = {
+        "depth": 5 * torch.rand(b, length, spaces.height, spaces.width),
+        "proprioception": torch.randn(b, length, 9),
+        "action": 2 * torch.rand(b, length, 3) - 1,
+        "reward": torch.randn(b, length),
+        "continuation": torch.ones(b, length, dtype=torch.bool),
+        "is_first": torch.zeros(b, length, dtype=torch.bool),
+    }
+    sequences["is_first"][:, 0] = True
+    sequences["continuation"][0, [9, 17]] = False
+    sequences["is_first"][0, [10, 18]] = True
+    with torch.no_grad():
+        posterior, _ = model.observe(sequences, sample=False)
+        elsewhere = [torch.rand(7) for _ in range(horizon)]
+        result = termination_foresight(model, sequences, posterior, sequences["is_first"], context, horizon, elsewhere)
+        assert result["terminations"] == 2
+        # entry 9 is 9 entries into its episode: starts 9 - k >= 2 for k <= 6 (all); entry 17 is 7 in: k <= 5
+        assert [row["terminations"] for row in result["prior"]] == [2, 2, 2, 2, 2, 1]
+        for row in result["prior"]:
+            k, expected = row["k"], []
+            for end in (9, 17) if row["k"] <= 5 else (9,):
+                state = index(posterior, (torch.tensor([0]), torch.tensor([end - k])))
+                for step in range(end - k + 1, end + 1):
+                    state = model.rssm.img_step(state, sequences["action"][0:1, step], sample=False)
+                expected.append(1 - model.decode(state.feature, ("continuation",))["continuation"].item())
+            assert abs(row["predicted_termination"] - sum(expected) / len(expected)) < 1e-5, (k, row)
+            assert abs(row["predicted_termination_elsewhere"] - elsewhere[k - 1].mean().item()) < 1e-6
+            assert abs(row["true_reward"] - sequences["reward"][0, [9, 17][: len(expected)]].mean().item()) < 1e-6
+            assert 0.0 <= row["auc"] <= 1.0 and "predicted_reward" in row
+        own = model.decode(posterior.feature[0, [9, 17]], ("continuation",))["continuation"]
+        assert abs(result["posterior"]["predicted_termination"] - (1 - own).mean().item()) < 1e-6
+        sequences["continuation"][:] = True
+        none = termination_foresight(model, sequences, posterior, sequences["is_first"], context, horizon, elsewhere)
+        assert none == {"terminations": 0, "posterior": {}, "prior": []}
