@@ -190,6 +190,15 @@ ROWS = [  # folder, note shown beside it (the README's order)
         "latent mode",
     ),
     ("mad-dreamer-cpu-horizon8-s1", "the same, seed 1; `best.pt` (200 k); latent mode"),
+    (
+        "mad-dreamer-cpu-valboth-s0",
+        "the default with validation in both scenes ranked pooled (`validation.scenes=[cluttered,forest]`; trains as "
+        "`replay1m-s0`), to 500 k env steps; `best.pt` (250 k: the twin's, bit for bit); latent mode; sampled",
+    ),
+    (
+        "mad-dreamer-cpu-valboth-s2",
+        "the same, seed 2 (trains as `replay1m-s2`); `best.pt` (250 k; the twin's 400 k); latent mode; sampled",
+    ),
 ]
 OUTCOMES = ("success_rate", "collision_rate", "out_of_arena_rate", "time_out_rate")
 
