@@ -199,6 +199,12 @@ ROWS = [  # folder, note shown beside it (the README's order)
         "mad-dreamer-cpu-valboth-s2",
         "the same, seed 2 (trains as `replay1m-s2`); `best.pt` (250 k; the twin's 400 k); latent mode; sampled",
     ),
+    (
+        "mad-dreamer-cpu-collision20-s0",
+        "the default with four times the collision penalty (`env.reward.collision=20`), to 400 k env steps; `best.pt` "
+        "(325 k); latent mode; sampled",
+    ),
+    ("mad-dreamer-cpu-collision20-s2", "the same, seed 2; `best.pt` (150 k); latent mode; sampled"),
 ]
 OUTCOMES = ("success_rate", "collision_rate", "out_of_arena_rate", "time_out_rate")
 
