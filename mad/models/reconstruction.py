@@ -29,7 +29,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from mad.models.rssm import index
+from mad.models.rssm import State, index
 from mad.models.world_model import UP, VELOCITY, WorldModel
 
 MAPS = ("occupancy", "visibility")
@@ -193,9 +193,9 @@ def score_world_model(
         rollout, elsewhere = [], []  # elsewhere: the termination probabilities of these rollouts, per k [R]
         for k in range(1, horizon + 1):
             truth = {key: value[start_rows, future[:, k - 1]] for key, value in sequences.items()}
-            decoded = model.decode(imagined.feature[:, k - 1])
-            elsewhere.append(1.0 - decoded["continuation"])
-            scores = _decoded_scores(model, decoded, truth)
+            predicted = model.decode(imagined.feature[:, k - 1])
+            elsewhere.append(1.0 - predicted["continuation"])
+            scores = _decoded_scores(model, predicted, truth)
             if last:
                 scores.update({f"baseline/{n}": v for n, v in _baselines(truth, last).items()})
             rollout.append({"k": k, **scores})
@@ -211,7 +211,7 @@ def score_world_model(
 def termination_foresight(
     model: WorldModel,
     sequences: dict[str, Tensor],
-    posterior,
+    posterior: State,
     is_first: Tensor,
     context: int,
     horizon: int,
@@ -223,9 +223,9 @@ def termination_foresight(
     episode, as the ordinary rollouts), read at the terminal entry. Per k: the terminations scored, the mean
     predicted termination probability (1 - continuation) there and ``elsewhere[k - 1]``'s (the ordinary rollouts,
     none of which end within the horizon), the AUC of the two (0.5: no foresight, 1: every termination ranked
-    above every ordinary step) and the mean predicted and true reward at the terminations. ``posterior``: the
-    same for the posterior's own reading of the terminal entry (which sees the final observation) against its reading
-    of the non-terminal entries."""
+    above every ordinary step) and the mean predicted and true reward at the terminations. The result's
+    ``posterior`` entry: the same for the posterior's own reading of the terminal entry (which sees the final
+    observation) against its reading of the non-terminal entries."""
     since = steps_into_episode(is_first)
     rows, ends = (~sequences["continuation"].bool()).nonzero(as_tuple=True)
     if rows.numel() == 0:
