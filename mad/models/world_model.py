@@ -94,6 +94,7 @@ class WorldModelConfig:
     sensory_scale: float = 1.0  # weight of the sensory term inside the reconstruction (grid terms sum 8,000 voxels)
     occupancy_positive_weight: float = 1.0  # BCE weight of occupied (visible) voxels; 1 = paper eq. (10)
     occupancy_level_weights: tuple[float, ...] = ()  # per grid level (ground up), times the positive weight; (): 1
+    termination_weight: float = 1.0  # weight of the entries that end an episode in the reward and continuation losses
     open_loop_weight: float = 0.0  # weight of the open-loop prior's sensory / reward / continuation loss; 0: off
     open_loop_horizon: int = 16  # prior steps rolled from each start
     open_loop_stride: int = 4  # steps between the posterior states the open-loop rollouts start from
@@ -120,7 +121,7 @@ class WorldModelConfig:
         check_range("model.reward_bins", self.reward_bins, 2, 4096)
         for name in (
             "kl_dynamics", "kl_representation", "free_bits", "recon_scale", "grid_scale", "sensory_scale",
-            "occupancy_positive_weight", "open_loop_weight",
+            "occupancy_positive_weight", "termination_weight", "open_loop_weight",
         ):  # fmt: skip
             check_range(f"model.{name}", getattr(self, name), 0.0, 1e4)
         for i, level_weight in enumerate(self.occupancy_level_weights):
@@ -317,15 +318,18 @@ class WorldModel(nn.Module):
 
     def _low_dimensional_losses(self, out: dict[str, Tensor], batch: dict[str, Tensor]) -> dict[str, Tensor]:
         """Sensory (scaled symlog squared error), reward (two-hot) and continuation (BCE) losses [...] of head
-        outputs ``out`` against the same-shaped entries of ``batch``."""
+        outputs ``out`` against the same-shaped entries of ``batch``; the reward and continuation losses of an entry
+        that ends its episode (continuation 0) count ``termination_weight`` times."""
         terms = {}
         if "sensory" in out:
             target = symlog(batch["proprioception"][..., self.sensory_dims])
             terms["sensory"] = self.cfg.sensory_scale * (out["sensory"] - target).square().sum(-1)
+        continuation = batch["continuation"].to(out["continuation"].dtype)
+        weight = 1.0 + (self.cfg.termination_weight - 1.0) * (1.0 - continuation)  # [...]
         if "reward" in out:
-            terms["reward"] = self.two_hot.loss(out["reward"], batch["reward"])
-        terms["continuation"] = F.binary_cross_entropy_with_logits(
-            out["continuation"], batch["continuation"].to(out["continuation"].dtype), reduction="none"
+            terms["reward"] = weight * self.two_hot.loss(out["reward"], batch["reward"])
+        terms["continuation"] = weight * F.binary_cross_entropy_with_logits(
+            out["continuation"], continuation, reduction="none"
         )
         return terms
 

@@ -210,6 +210,51 @@ def test_occupancy_positive_weight_scales_only_occupied_voxels():
     assert torch.allclose(terms[3.0, False], terms[1.0, False])
 
 
+def test_termination_weight_scales_only_terminal_entries():
+    """Same weights and samples at termination weights 1 and 4: the reward and continuation losses of the entries
+    that end an episode grow 4x, the others' and the sensory loss stay; a negative weight is refused."""
+    batch = _batch(b=3, t=6)
+    per_entry = {}
+    for weight in (1.0, 4.0):
+        torch.manual_seed(0)
+        model = WorldModel(dataclasses.replace(TINY, termination_weight=weight), SPACES)
+        out = model.heads(model.loss(batch)[2].feature)
+        per_entry[weight] = model._low_dimensional_losses(out, batch)
+    terminal = ~batch["continuation"]
+    assert terminal.any() and (~terminal).any()
+    for name in ("reward", "continuation"):
+        scaled, plain = per_entry[4.0][name].detach(), per_entry[1.0][name].detach()
+        assert torch.allclose(scaled[terminal], 4 * plain[terminal])
+        assert torch.equal(scaled[~terminal], plain[~terminal])
+    assert torch.equal(per_entry[4.0]["sensory"], per_entry[1.0]["sensory"])
+    with pytest.raises(ConfigError, match=r"model\.termination_weight"):
+        WorldModelConfig(termination_weight=-1.0)
+
+
+@pytest.mark.parametrize("weight", [1.0, 3.0, 10.0])
+def test_termination_weight_moves_the_best_constant_prediction_as_class_weighting_does(weight):
+    """On entries of which a share p ends the episode, the continuation loss's best constant termination
+    probability is p w / (p w + 1 - p) (weighted BCE's minimiser): its gradient vanishes there and the loss is higher
+    on either side."""
+    model = WorldModel(dataclasses.replace(TINY, termination_weight=weight), SPACES)
+    continuation = torch.ones(1000, dtype=torch.bool)
+    continuation[:50] = False  # p = 0.05
+    p = 0.05
+    best = p * weight / (p * weight + 1 - p)
+    best_logit = math.log((1 - best) / best)  # of continuing
+
+    def mean_loss(logit: float) -> torch.Tensor:
+        x = torch.tensor(logit, dtype=torch.float64, requires_grad=True)
+        out = {"continuation": x.expand(1000)}
+        loss = model._low_dimensional_losses(out, {"continuation": continuation})["continuation"].mean()
+        loss.backward()
+        return loss.detach(), x.grad
+
+    at_best, gradient = mean_loss(best_logit)
+    assert abs(gradient.item()) < 1e-9
+    assert mean_loss(best_logit - 0.1)[0] > at_best and mean_loss(best_logit + 0.1)[0] > at_best
+
+
 def test_occupancy_level_weights_scale_each_level_of_occupied_voxels():
     """With one level occupied at a time (all voxels visible), the occupancy term scales by that level's weight;
     free voxels are untouched; a weight list of the wrong length is refused naming the field."""
