@@ -205,6 +205,11 @@ ROWS = [  # folder, note shown beside it (the README's order)
         "(325 k); latent mode; sampled",
     ),
     ("mad-dreamer-cpu-collision20-s2", "the same, seed 2; `best.pt` (150 k); latent mode; sampled"),
+    (
+        "mad-dreamer-cpu-termweight4-s0",
+        "the default with the world model's crash entries weighted x4 (`model.termination_weight=4`), to 400 k env "
+        "steps; `best.pt` (175 k); latent mode; sampled",
+    ),
 ]
 OUTCOMES = ("success_rate", "collision_rate", "out_of_arena_rate", "time_out_rate")
 
