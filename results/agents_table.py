@@ -210,6 +210,12 @@ ROWS = [  # folder, note shown beside it (the README's order)
         "the default with the world model's crash entries weighted x4 (`model.termination_weight=4`), to 400 k env "
         "steps; `best.pt` (175 k); latent mode; sampled",
     ),
+    (
+        "mad-dreamer-cpu-liftedwm-s0",
+        "the default from the lifted-encoder world model with the target velocity (`model.encoder=lifted`, "
+        "`init_from=` its 2,635-update `mad train-wm` run), stopped at 187 k env steps (imagination never climbed); "
+        "`best.pt` (150 k); latent mode; sampled",
+    ),
 ]
 OUTCOMES = ("success_rate", "collision_rate", "out_of_arena_rate", "time_out_rate")
 
