@@ -216,6 +216,11 @@ ROWS = [  # folder, note shown beside it (the README's order)
         "`init_from=` its 2,635-update `mad train-wm` run), stopped at 187 k env steps (imagination never climbed); "
         "`best.pt` (150 k); latent mode; sampled",
     ),
+    (
+        "mad-dreamer-cpu-openloop-s0",
+        "the default with the open-loop term (`model.open_loop_weight=1 model.open_loop_stride=16`), stopped at "
+        "255 k env steps; `best.pt` (150 k); latent mode; sampled",
+    ),
 ]
 OUTCOMES = ("success_rate", "collision_rate", "out_of_arena_rate", "time_out_rate")
 
