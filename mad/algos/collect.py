@@ -111,6 +111,24 @@ class Collector:
         self._episodes.add(info)
         self.obs = obs
 
+    def state_dict(self) -> dict:
+        """The episode starts, the statistics so far and the policy's own state (if it keeps one): with the env's
+        and the replay's state, what a resumed run collects from (:meth:`load_state_dict`)."""
+        policy = getattr(self.policy, "state_dict", None)
+        return {
+            "is_first": self.writer.is_first.clone(),
+            "stats": self._episodes.state_dict(),
+            "policy": policy() if policy is not None else None,
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        """Continue from :meth:`state_dict`, the env restored first (its observation is the collector's)."""
+        self.obs = self.env.obs
+        self.writer.is_first = state["is_first"].clone()
+        self._episodes.load_state_dict(state["stats"])
+        if state["policy"] is not None:
+            self.policy.load_state_dict(state["policy"])
+
     def pop_stats(self) -> dict[str, float]:
         """Means over the steps and the episodes finished since the last call (see :meth:`EpisodeStats.pop`)."""
         return self._episodes.pop()

@@ -60,6 +60,28 @@ def dreamer_policy(model: WorldModel, agent: ActorCritic, env: NavigationEnv, de
     return LatentPolicy(model, lambda features, obs: agent.actor(features), env, deterministic)
 
 
+class PrefillThenActor:
+    """The prefill policy until the trainer has ``prefill`` env steps stored, then the actor; the actor filters its
+    posterior all along, fed the actions actually taken, so it starts mid-episode on a current state."""
+
+    def __init__(self, prefill: Policy, actor: LatentPolicy, trainer: WorldModelTrainer):
+        self.prefill, self.actor, self.trainer = prefill, actor, trainer
+
+    def __call__(self, obs: dict[str, Tensor]) -> Tensor:
+        action = self.actor(obs)
+        if self.trainer.env_steps < self.trainer.cfg.prefill:
+            action = self.prefill(obs)
+            self.actor.action = normalise_action(self.trainer.env, action)
+        return action
+
+    def state_dict(self) -> dict:
+        return {"prefill": self.prefill.state_dict(), "actor": self.actor.state_dict()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.prefill.load_state_dict(state["prefill"])
+        self.actor.load_state_dict(state["actor"])
+
+
 class DreamerTrainer(WorldModelTrainer):
     cfg: DreamerTrainConfig
     kind = "dreamer"
@@ -108,20 +130,9 @@ class DreamerTrainer(WorldModelTrainer):
         if cfg.behaviour != "actor":
             return super().behaviour_policy(seed)
         actor = dreamer_policy(self.model, self.agent, self.env)
-        if cfg.prefill_behaviour == "actor" or self.env_steps >= cfg.prefill:
+        if cfg.prefill_behaviour == "actor":
             return actor
-        prefill = make_policy(cfg.prefill_behaviour, self.env, seed=seed + 1)
-
-        def policy(obs: dict[str, Tensor]) -> Tensor:
-            """The prefill policy until ``prefill`` env steps are stored, then the actor; the actor filters its
-            posterior all along, fed the actions actually taken, so it starts mid-episode on a current state."""
-            action = actor(obs)
-            if self.env_steps < cfg.prefill:
-                action = prefill(obs)
-                actor.action = normalise_action(self.env, action)
-            return action
-
-        return policy
+        return PrefillThenActor(make_policy(cfg.prefill_behaviour, self.env, seed=seed + 1), actor, self)
 
     def imagination_starts(self, posterior: State, batch: dict[str, Tensor]) -> State:
         """The start states [S] of this update's imagined rollouts (``agent.starts_from``): the last posterior of

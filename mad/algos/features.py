@@ -32,6 +32,7 @@ from mad.config import ConfigError, check_range, from_dict, to_dict
 from mad.envs.navigation import NavigationEnv
 from mad.models.distributions import symlog
 from mad.models.world_model import TARGET_VELOCITY, Spaces, WorldModel, WorldModelConfig
+from mad.sim import tensors
 from mad.utils.distributed import SINGLE, World, broadcast_modules
 
 
@@ -148,6 +149,20 @@ class MADFeatures:
         if self.trainable:
             out["optimizer"] = self.optimizer.state_dict()
         return out
+
+    def acting_state(self) -> dict:
+        """The posterior, the previous action and the episode starts (and the replay writer's) of the running
+        episodes."""
+        out = {"state": tensors.state(self.state), "action": self.action.clone(), "is_first": self.is_first.clone()}
+        if self.trainable:
+            out["writer_is_first"] = self.writer.is_first.clone()
+        return out
+
+    def load_acting_state(self, state: dict) -> None:
+        self.state = tensors.from_state(self.state, state["state"])
+        self.action, self.is_first = state["action"].clone(), state["is_first"].clone()
+        if self.trainable:
+            self.writer.is_first = state["writer_is_first"].clone()
 
     def load_state_dict(self, state: dict) -> None:
         """Load :meth:`state_dict` (the sampling generator is per rank: the trainer's local state holds it)."""

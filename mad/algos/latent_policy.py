@@ -12,6 +12,7 @@ from mad.algos.collect import denormalise_action
 from mad.config import check_choice
 from mad.envs.navigation import NavigationEnv
 from mad.models.world_model import WorldModel
+from mad.sim import tensors
 
 LATENTS = ("mode", "sample")  # how an evaluated policy takes the posterior's categorical latents
 
@@ -46,6 +47,14 @@ class LatentPolicy:
         action = policy.mean if self.deterministic else policy.sample()
         self.action = action.clamp(-1.0, 1.0)
         return denormalise_action(self.env, self.action)
+
+    def state_dict(self) -> dict:
+        """The posterior and the previous action: where a resumed run's acting goes on from."""
+        return {"state": tensors.state(self.state), "action": self.action.clone()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.state = tensors.from_state(self.state, state["state"])
+        self.action = state["action"].clone()
 
 
 class LatentActor(nn.Module):

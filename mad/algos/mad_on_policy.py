@@ -82,6 +82,12 @@ class MADPerception:
         counts["world_model"] = sum(p.numel() for p in self.mad.model.parameters())
         return counts
 
+    def acting_state(self) -> dict:
+        return self.mad.acting_state()
+
+    def load_acting_state(self, state: dict) -> None:
+        self.mad.load_acting_state(state)
+
     def local_state(self) -> dict:
         return {**super().local_state(), "mad_generator": self.mad.generator.get_state()}
 

@@ -3,8 +3,9 @@
 A subclass builds its networks and optimisers, names them in :meth:`OnPolicyTrainer.modules` /
 :meth:`OnPolicyTrainer.optimizers` (so checkpoints and resume cover them) and implements
 :meth:`OnPolicyTrainer.iteration` (collect some env steps, update, return metrics). Checkpoints are written
-atomically every ``checkpoint_minutes`` and at the end; ``--resume`` continues with fresh episodes. Under
-``torchrun`` each rank steps its share of ``env.n_envs`` (:mod:`mad.utils.distributed`); rank 0 logs and saves.
+atomically every ``checkpoint_minutes`` and at the end, with the envs' running episodes; ``--resume`` goes on as
+the uninterrupted run would. Under ``torchrun`` each rank steps its share of ``env.n_envs``
+(:mod:`mad.utils.distributed`); rank 0 logs and saves.
 """
 
 from __future__ import annotations
@@ -76,11 +77,11 @@ class OnPolicyTrainer:
         broadcast_modules(*self.modules().values())
         self.world.diverge_rng(cfg.seed)  # (the ranks sample their own noise)
         self.env_steps, self.updates, self.train_seconds = 0, 0, 0.0
-        if resume:
-            self._load(load_checkpoint(checkpoint_path, self.env.device, resumable=True), checkpoint_path)
         self.obs = self.env.reset()
         self.after_reset(self.obs)
         self.stats = EpisodeStats()
+        if resume:  # (after the reset: a checkpoint with the env's state puts back its running episodes)
+            self._load(load_checkpoint(checkpoint_path, self.env.device, resumable=True), checkpoint_path)
         self.logger = run_logger(self.run_dir, cfg.tensorboard, self.world, self.env_steps if resume else None)
 
     # ------------------------------------------------------------------------------------ subclass hooks
@@ -114,15 +115,34 @@ class OnPolicyTrainer:
     ) -> None:
         """Called after every ``env.step(action)`` (m/s^2) with what it returned."""
 
+    def acting_state(self) -> dict:
+        """What the perception carries from step to step (saved with the env's state for an exact resume)."""
+        return {}
+
+    def load_acting_state(self, state: dict) -> None:
+        """Restore :meth:`acting_state`."""
+
     # ------------------------------------------------------------------------------------------ checkpoints
     def local_state(self) -> dict:
-        """What differs between the ranks of a distributed run: the RNG stream and the env's curriculum."""
-        return {"rng": rng_state(), "curriculum": self.env.curriculum.state_dict()}
+        """What differs between the ranks of a distributed run: the RNG stream, the env (its running episodes and
+        curriculum), the episode statistics and the perception's acting state: a resumed run goes on as the
+        uninterrupted one would."""
+        return {
+            "rng": rng_state(),
+            "env_state": self.env.state_dict(),
+            "episode_stats": self.stats.state_dict(),
+            "acting_state": self.acting_state(),
+        }
 
     def load_local_state(self, state: dict) -> None:
-        set_rng_state(state["rng"])
-        if "curriculum" in state:  # (runs saved before the curriculum existed have none)
+        if "env_state" in state:
+            self.env.load_state_dict(state["env_state"])
+            self.obs = self.env.obs
+            self.stats.load_state_dict(state["episode_stats"])
+            self.load_acting_state(state["acting_state"])
+        elif "curriculum" in state:  # (older runs resume with fresh episodes at their difficulty)
             self.env.load_curriculum(state["curriculum"])
+        set_rng_state(state["rng"])
 
     def payload(self) -> dict:
         return {

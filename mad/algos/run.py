@@ -187,6 +187,19 @@ class EpisodeStats:
         if terms:
             self._term_steps += next(iter(terms.values())).numel()
 
+    def state_dict(self) -> dict:
+        """The sums so far (a run resumed from them logs the means the uninterrupted one would)."""
+        return {
+            "episode_sums": dict(self._episode_sums),
+            "episodes": self._episodes,
+            "term_sums": dict(self._term_sums),
+            "term_steps": self._term_steps,
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self._episode_sums, self._term_sums = dict(state["episode_sums"]), dict(state["term_sums"])
+        self._episodes, self._term_steps = state["episodes"], int(state["term_steps"])
+
     def pop(self) -> dict[str, float]:
         """Since the last call: ``reward/<term>``, each unweighted reward term's mean per env step, and the means
         of the finished episodes' records as ``episode/<key>`` (absent if none ended)."""

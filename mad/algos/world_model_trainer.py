@@ -4,8 +4,9 @@ Loop: every vector step of the env appends ``n_envs`` entries to the replay; onc
 stored, model updates (one batch of ``batch_size x sequence_length`` entries each) are run so that the entries
 trained per env step collected stay at ``replay_ratio``. Every ``eval_every`` env steps the model is scored on a
 held-out set (:func:`mad.models.reconstruction.score_world_model`, collected once with another seed); every
-``checkpoint_minutes`` and at the end the model, optimiser, counters, RNG state and the replay are written
-atomically, so a killed run resumes where its last checkpoint left it (the envs start fresh episodes then).
+``checkpoint_minutes`` and at the end the model, optimiser, counters, RNG streams, the envs' running episodes,
+the behaviour policy's state and the replay are written atomically, so a killed run resumed from its last
+checkpoint trains on as the uninterrupted run would.
 Under ``torchrun`` each rank collects with its share of ``env.n_envs`` into its own replay and trains on its share
 of ``batch_size`` (:mod:`mad.utils.distributed`); rank 0 evaluates, logs and writes the checkpoint.
 """
@@ -243,12 +244,19 @@ class WorldModelTrainer:
         self.generator = torch.Generator().manual_seed(world.seed(cfg.seed + 7))
         self.env_steps = 0  # all ranks'
         self.updates = 0
+        self.last_eval_at = 0  # env steps at the last held-out evaluation
+        self.pending: list[dict[str, torch.Tensor]] = []  # the metrics of the updates not yet logged
         self.train_seconds = 0.0  # wall time spent in train() over this run and the runs it resumed
-        if resume:
-            self._load(load_checkpoint(checkpoint_path, self.env.device, resumable=True), checkpoint_path)
-        policy_seed = world.seed(cfg.seed + 1 + self.updates)  # a resumed run does not replay the same noise
-        self.collector = Collector(self.env, self.replay, self.behaviour_policy(policy_seed))
+        payload = load_checkpoint(checkpoint_path, self.env.device, resumable=True) if resume else None
+        policy_seed = cfg.seed + 1
+        if payload is not None:  # (the behaviour policy depends on how far the run got)
+            self.env_steps, self.updates = int(payload["env_steps"]), int(payload["updates"])
+            if "env_state" not in payload:  # saved without the acting state: fresh episodes, so fresh policy noise too
+                policy_seed += self.updates
+        self.collector = Collector(self.env, self.replay, self.behaviour_policy(world.seed(policy_seed)))
         self.eval_batch = evaluation_set(cfg) if world.main else None
+        if payload is not None:  # (last: the RNG streams continue from the checkpoint)
+            self._load(payload, checkpoint_path)
         self.logger = run_logger(self.run_dir, cfg.tensorboard, world, self.env_steps if resume else None)
 
     def parameter_counts(self) -> dict[str, int]:
@@ -271,18 +279,24 @@ class WorldModelTrainer:
 
     # ------------------------------------------------------------------------------------------ checkpoints
     def local_state(self) -> dict:
-        """What differs between the ranks of a distributed run: the RNG streams and the env's curriculum."""
+        """What differs between the ranks of a distributed run: the RNG streams, the env (its episodes and
+        curriculum) and the collector (the behaviour policy's state): a resumed run collects as the uninterrupted
+        one would."""
         return {
             "rng": rng_state(),
             "generator": self.generator.get_state(),
-            "curriculum": self.env.curriculum.state_dict(),
+            "env_state": self.env.state_dict(),
+            "collector_state": self.collector.state_dict(),
         }
 
     def load_local_state(self, state: dict) -> None:
-        set_rng_state(state["rng"])
-        if "curriculum" in state:  # (runs saved before the curriculum existed have none)
+        if "env_state" in state:
+            self.env.load_state_dict(state["env_state"])
+            self.collector.load_state_dict(state["collector_state"])
+        elif "curriculum" in state:  # (older runs resume with fresh episodes at their difficulty)
             self.env.load_curriculum(state["curriculum"])
         self.generator.set_state(state["generator"])
+        set_rng_state(state["rng"])
 
     def payload(self) -> dict:
         return {
@@ -293,6 +307,8 @@ class WorldModelTrainer:
             "optimizer": self.optimizer.state_dict(),
             "env_steps": self.env_steps,
             "updates": self.updates,
+            "last_eval_at": self.last_eval_at,
+            "pending_metrics": self.pending,
             "train_seconds": self.train_seconds,
             "world_size": self.world.size,
             **self.local_state(),
@@ -310,8 +326,10 @@ class WorldModelTrainer:
         self.optimizer.load_state_dict(payload["optimizer"])
         self.env_steps, self.updates = int(payload["env_steps"]), int(payload["updates"])
         self.train_seconds = float(payload["train_seconds"])
-        self.load_local_state(rank_state(payload, self.world, path))
+        self.last_eval_at = int(payload.get("last_eval_at", self.env_steps))
+        self.pending = list(payload.get("pending_metrics", []))
         load_replay(self.run_dir, self.world, self.replay, self.env.device)
+        self.load_local_state(rank_state(payload, self.world, path))
 
     # --------------------------------------------------------------------------------------------- training
     def update(self) -> dict[str, torch.Tensor]:
@@ -357,8 +375,6 @@ class WorldModelTrainer:
         clock = RunClock(
             cfg.time_limit_minutes, cfg.checkpoint_minutes, self.env_steps, self.updates, self.train_seconds
         )
-        last_eval_at = self.env_steps
-        pending: list[dict[str, torch.Tensor]] = []
         evaluation: dict[str, float] = {}
         try:
             with clock.stop_on_signal():
@@ -371,17 +387,18 @@ class WorldModelTrainer:
                     if updates_due > 0:
                         set_learning_rates(self.optimizers(), lr_factor)
                     for _ in range(updates_due):
-                        pending.append(self.update())
+                        self.pending.append(self.update())
                         if self.updates % cfg.log_every == 0:
+                            pending = self.pending
                             record = {k: torch.stack([m[k] for m in pending]).mean() for k in pending[0]}
                             record.update(self.collector.pop_stats())
                             record.update(clock.throughput(self.env_steps, self.updates))
                             record["lr_factor"] = lr_factor
                             logged = self.logger.log(self.env_steps, record)
                             bar.set_postfix(progress_postfix(logged, self.updates))
-                            pending = []
-                    if self.env_steps - last_eval_at >= cfg.eval_every and self.updates:
-                        last_eval_at = self.env_steps
+                            self.pending = []
+                    if self.env_steps - self.last_eval_at >= cfg.eval_every and self.updates:
+                        self.last_eval_at = self.env_steps
                         if main:
                             evaluation = self.logger.log(self.env_steps, self.evaluate())
                             bar.write(_summary(self.env_steps, evaluation))

@@ -46,6 +46,7 @@ PRIVILEGED_HEIGHT = 13  # index of the height above the ground in the privileged
 SUCCESS_RULES = ("arrival", "hold")
 # per-env episode buffers that restart at 0 (the running minimum min_clearance restarts at inf)
 EPISODE_SUMS = ("episode_step", "episode_return", "path_length", "arrival_step", "peak_speed", "speed_sum")
+EPISODE_STATE = ("scene", "params", "mount", "max_speed", "state", *EPISODE_SUMS, "min_clearance")  # per env
 REWARD_TERMS = (
     "survival", "collision", "velocity", "position", "height", "approach", "avoid", "jerk", "exit", "progress",
     "arrival",
@@ -397,6 +398,43 @@ class NavigationEnv:
     def privileged_state(self) -> Tensor:
         """Full state for asymmetric critics: [n, privileged_dim] (see :func:`state_observation`)."""
         return self.obs["privileged"]
+
+    def state_dict(self) -> dict:
+        """Everything that decides how the env goes on (the running episodes, their counters, the visibility
+        history, the episodes drawn ahead, the curriculum, the generator): a run resumed from it steps as the
+        uninterrupted one would (the env must have been built from the same config)."""
+        if self.obs is None:
+            raise RuntimeError("call env.reset() before env.state_dict()")
+        pool = None if self._pool is None else tensors.state(self._pool)
+        return {
+            "n_envs": self.n_envs,
+            "generator": self.generator.get_state(),
+            "curriculum": self.curriculum.state_dict(),
+            "pool": pool,
+            "pool_next": self._pool_next,
+            **{name: tensors.state(getattr(self, name)) for name in EPISODE_STATE},
+            "obs": {key: value.detach().clone() for key, value in self.obs.items()},
+            "visibility": None if self.visibility is None else [t.clone() for t in self.visibility.state],
+            "fusion": None if self.fusion is None else self.fusion.state_dict(),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        """Continue from :meth:`state_dict` of an env built from the same config."""
+        if int(state["n_envs"]) != self.n_envs:
+            raise ValueError(f"the saved env state has {state['n_envs']} envs, this env {self.n_envs} (env.n_envs?)")
+        self.generator.set_state(state["generator"])
+        self.curriculum.load_state_dict(state["curriculum"])
+        template = EpisodeSpec(self.scene, self.params, self.mount, self.max_speed)
+        self._pool = tensors.from_state(template, state["pool"])
+        self._pool_next = int(state["pool_next"])
+        for name in EPISODE_STATE:
+            setattr(self, name, tensors.from_state(getattr(self, name), state[name]))
+        self.obs = dict(state["obs"])
+        if self.visibility is not None:
+            for current, saved in zip(self.visibility.state, state["visibility"], strict=True):
+                current.copy_(saved)
+        if self.fusion is not None:
+            self.fusion.load_state_dict(state["fusion"])
 
     # ------------------------------------------------------------------------------------ internals
     def _grad_context(self):

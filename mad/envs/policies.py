@@ -33,28 +33,47 @@ EXPLORE_HOLD = (1.0, 2.0)  # s: how long a command holds
 Policy = Callable[[dict[str, Tensor]], Tensor]
 
 
-def make_policy(name: str, env: NavigationEnv, seed: int | None = None) -> Policy:
+class ScriptedPolicy:
+    """A scripted policy: ``act`` with the generator and the per-env tensors it updates in place (``buffers``),
+    which :meth:`state_dict` saves so that a resumed run draws what the uninterrupted one would."""
+
+    def __init__(self, act: Policy, generator: torch.Generator, buffers: dict[str, Tensor] | None = None):
+        self.act, self.generator, self.buffers = act, generator, buffers or {}
+
+    def __call__(self, obs: dict[str, Tensor]) -> Tensor:
+        return self.act(obs)
+
+    def state_dict(self) -> dict:
+        return {"generator": self.generator.get_state(), **{k: v.clone() for k, v in self.buffers.items()}}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.generator.set_state(state["generator"])
+        for key, buffer in self.buffers.items():
+            buffer.copy_(state[key])
+
+
+def make_policy(name: str, env: NavigationEnv, seed: int | None = None) -> ScriptedPolicy:
     """The scripted policy ``name`` for ``env``; ``seed`` (default: the env seed + 1) drives its randomness."""
     if name not in POLICIES:
         raise ValueError(f"policy={name!r} is not allowed; choose one of {', '.join(POLICIES)}")
     up = torch.tensor([0.0, 0.0, env.cfg.dynamics.gravity], device=env.device)
     generator = torch.Generator(device=env.device).manual_seed(env.cfg.seed + 1 if seed is None else seed)
     if name == "hover":
-        return lambda obs: up.expand(env.n_envs, 3).clone()
+        return ScriptedPolicy(lambda obs: up.expand(env.n_envs, 3).clone(), generator)
 
     def straight(obs: dict[str, Tensor]) -> Tensor:
         p = obs["proprioception"]  # local frame: [v_tar, v, body z]
         return up + STRAIGHT_GAIN * (p[:, 0:3] - p[:, 3:6])
 
     if name == "straight":
-        return straight
+        return ScriptedPolicy(straight, generator)
     if name == "random":
 
         def random(obs: dict[str, Tensor]) -> Tensor:
             low, high = env.action_low, env.action_high
             return low + (high - low) * torch.rand(env.n_envs, 3, generator=generator, device=env.device)
 
-        return random
+        return ScriptedPolicy(random, generator)
     decay = math.exp(-env.dt / WANDER_TIME)
     noise = torch.zeros(env.n_envs, 3, device=env.device)
 
@@ -63,11 +82,11 @@ def make_policy(name: str, env: NavigationEnv, seed: int | None = None) -> Polic
         return noise.mul_(decay).add_(fresh, alpha=strength * WANDER_STD * math.sqrt(1.0 - decay**2))
 
     if name == "wander":
-        return lambda obs: straight(obs) + wander_noise(1.0)
-    return _explore(env, generator, up, wander_noise)
+        return ScriptedPolicy(lambda obs: straight(obs) + wander_noise(1.0), generator, {"noise": noise})
+    return _explore(env, generator, up, wander_noise, noise)
 
 
-def _explore(env: NavigationEnv, generator: torch.Generator, up: Tensor, wander_noise) -> Policy:
+def _explore(env: NavigationEnv, generator: torch.Generator, up: Tensor, wander_noise, noise: Tensor) -> ScriptedPolicy:
     """The ``explore`` policy (module docstring); its commands live in a per-env state drawn from ``generator``."""
     n, device = env.n_envs, env.device
 
@@ -96,4 +115,5 @@ def _explore(env: NavigationEnv, generator: torch.Generator, up: Tensor, wander_
         command = torch.cat([speed[:, None] * heading, climb[:, None]], -1)
         return up + STRAIGHT_GAIN * (command - p[:, 3:6]) + wander_noise(1.0 / 3.0)
 
-    return explore
+    commands = {"speed": speed, "turn": turn, "height": height, "steps_left": steps_left}
+    return ScriptedPolicy(explore, generator, {"noise": noise, **commands})

@@ -41,6 +41,13 @@ class HitFusion:
             self.points[env] = self.points[env][:0]
         self.lowest[ids] = math.inf
 
+    def state_dict(self) -> dict:
+        return {"points": [points.clone() for points in self.points], "lowest": self.lowest.clone()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.points = list(state["points"])
+        self.lowest.copy_(state["lowest"])
+
     @torch.no_grad()
     def update(
         self, depth, camera: Camera, camera_origin, camera_rotation, position, rotation, ids=None

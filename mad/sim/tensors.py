@@ -80,3 +80,24 @@ def cat(first: T, second: T) -> T:
         return torch.cat([first, second])
     fields = dataclasses.fields(first)
     return dataclasses.replace(first, **{f.name: cat(getattr(first, f.name), getattr(second, f.name)) for f in fields})
+
+
+def state(batch):
+    """A detached copy of a (nested) dataclass of tensors as nested dicts: what a weights-only checkpoint holds."""
+    if batch is None:
+        return None
+    if isinstance(batch, Tensor):
+        return batch.detach().clone()
+    return {f.name: state(getattr(batch, f.name)) for f in dataclasses.fields(batch)}
+
+
+def from_state(template: T, saved) -> T:
+    """The batch :func:`state` saved, rebuilt in the dataclass structure of ``template`` (``None`` stays ``None``)."""
+    if saved is None:
+        return None
+    if isinstance(template, Tensor):
+        return saved
+    fields = dataclasses.fields(template)
+    return dataclasses.replace(
+        template, **{f.name: from_state(getattr(template, f.name), saved[f.name]) for f in fields}
+    )

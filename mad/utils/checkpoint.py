@@ -52,7 +52,10 @@ def load_checkpoint(
     return payload
 
 
-TRAINING_STATE = ("optimizer", "optimizers", "agent_optimizer", "rng", "generator")
+TRAINING_STATE = (
+    *("optimizer", "optimizers", "agent_optimizer", "rng", "generator", "pending_metrics"),
+    *("env_state", "collector_state", "episode_stats", "acting_state"),  # what an exact resume goes on from
+)
 
 
 def slim_checkpoint(payload: dict[str, Any], half: bool = False) -> dict[str, Any]:

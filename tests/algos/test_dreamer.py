@@ -471,7 +471,8 @@ def test_slim_checkpoint_loads_the_same_agent_and_refuses_to_resume(tmp_path):
         for (name, a), (_, b) in zip(full.state_dict().items(), slim.state_dict().items(), strict=True):
             assert b.dtype == a.dtype, name  # float16 on disk, float32 once loaded
             assert torch.allclose(a.float(), b.float(), rtol=1e-3, atol=1e-4), name
-    assert "optimizer" not in load_checkpoint(slim_run / CHECKPOINT)
+    slim = load_checkpoint(slim_run / CHECKPOINT)
+    assert not {"optimizer", "env_state", "collector_state", "pending_metrics"} & slim.keys()
     with pytest.raises(ValueError, match="slim"):
         DreamerTrainer(_config(), slim_run, resume=True)
 

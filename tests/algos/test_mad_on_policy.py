@@ -32,8 +32,7 @@ def test_trains_alongside_resumes_and_flies(tmp_path, algo):
     assert "world_model" in trainer.parameter_counts()
     resumed = trainer_class(dataclasses.replace(cfg, env_steps=768), run, resume=True)
     assert (resumed.mad.updates, resumed.mad.collected) == (trainer.mad.updates, 512)
-    # the saved replay, plus the first entries of the fresh episodes a resumed run starts
-    assert resumed.mad.replay.size == trainer.mad.replay.size + cfg.env.n_envs
+    assert resumed.mad.replay.size == trainer.mad.replay.size  # the envs go on with their running episodes
     for key, value in resumed.mad.model.state_dict().items():
         assert torch.equal(value, trainer.mad.model.state_dict()[key])
     resumed.train(progress=False)

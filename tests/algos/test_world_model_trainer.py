@@ -69,7 +69,7 @@ def test_kill_and_resume_continues_counters_and_optimiser(tmp_path):
         f.write('{"step": 400, "loss/total": 123.0}\n')  # logged by a killed call after its last checkpoint
     resumed = WorldModelTrainer(_config("env_steps=480"), run, resume=True)
     assert resumed.env_steps == 320 and resumed.updates == first.updates
-    assert resumed.replay.size == first.replay.size + 4  # restored, plus the fresh episodes' first observations
+    assert resumed.replay.size == first.replay.size  # restored: the envs go on with their running episodes
     state_a, state_b = first.optimizer.state_dict()["state"], resumed.optimizer.state_dict()["state"]
     assert state_a.keys() == state_b.keys()
     assert all(torch.equal(state_a[k]["exp_avg"], state_b[k]["exp_avg"]) for k in state_a)
