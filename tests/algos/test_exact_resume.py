@@ -24,11 +24,11 @@ from mad.utils.metrics import read_metrics
 
 WALL_CLOCK = ("env_steps_per_s", "updates_per_s", "train_minutes")
 
-SHORT_WM = ["env_steps=480", "prefill=120", "eval_every=160", "eval_envs=2", "eval_steps=30"]
+SHORT_WM = ["env_steps=480", "prefill=120", "replay_ratio=8", "eval_every=160", "eval_envs=2", "eval_steps=30"]
 VALIDATION = ["validation.every=160", "validation.episodes=2"]
 OVERRIDES = {  # learner: a run of a few updates that crosses evaluations, validations and episode ends
     "world-model": [*SHORT_WM, "behaviour=explore"],
-    "mad-dreamer": [*SHORT_WM, "replay_ratio=8", "prefill_behaviour=wander", *VALIDATION],
+    "mad-dreamer": [*SHORT_WM, "prefill_behaviour=wander", *VALIDATION],
     "dreamer": ["env_steps=480", "prefill=120", "eval_every=1000", "replay_ratio=8"],
     "ppo": ["env_steps=512"],
     "shac": ["env_steps=384"],
@@ -38,10 +38,11 @@ OVERRIDES = {  # learner: a run of a few updates that crosses evaluations, valid
 
 
 def _config_and_trainer(learner: str):
+    overrides = [*OVERRIDES[learner], "env.episode_time=2"]  # (episodes end within each half)
     if learner == "world-model":
-        return load_config(WorldModelTrainConfig, "wm/tiny", OVERRIDES[learner]), WorldModelTrainer
+        return load_config(WorldModelTrainConfig, "wm/tiny", overrides), WorldModelTrainer
     spec = ALGORITHMS[learner]
-    return load_config(spec.config, f"{spec.presets}/tiny", OVERRIDES[learner]), spec.trainer
+    return load_config(spec.config, f"{spec.presets}/tiny", overrides), spec.trainer
 
 
 def _stop_at(trainer, env_steps: int) -> None:
