@@ -221,6 +221,12 @@ ROWS = [  # folder, note shown beside it (the README's order)
         "the default with the open-loop term (`model.open_loop_weight=1 model.open_loop_stride=16`), stopped at "
         "255 k env steps; `best.pt` (150 k); latent mode; sampled",
     ),
+    (
+        "mad-dreamer-cpu-minstd10-s0",
+        "the default with the actor's std floor at 0.1 (`agent.min_std=0.1 agent.init_std=0.15`), to 400 k env "
+        "steps; `best.pt` (400 k); latent mode; sampled",
+    ),
+    ("mad-dreamer-cpu-minstd10-s2", "the same, seed 2; `best.pt` (400 k); latent mode; sampled"),
 ]
 OUTCOMES = ("success_rate", "collision_rate", "out_of_arena_rate", "time_out_rate")
 
