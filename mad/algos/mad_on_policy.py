@@ -14,7 +14,7 @@ from torch import Tensor, nn
 from mad.algos.collect import hover_action
 from mad.algos.features import FeatureActor, MADFeatures, MADFeaturesConfig
 from mad.algos.ppo_trainer import PPOTrainConfig, PPOTrainer
-from mad.algos.run import load_replay, save_replay
+from mad.algos.run import load_replay, rank_state, save_replay
 from mad.algos.shac_trainer import SHACTrainConfig, SHACTrainer
 from mad.config import ConfigError
 from mad.envs.navigation import NavigationConfig
@@ -89,7 +89,10 @@ class MADPerception:
         self.mad.load_acting_state(state)
 
     def local_state(self) -> dict:
-        return {**super().local_state(), "mad_generator": self.mad.generator.get_state()}
+        state = {**super().local_state(), "mad_generator": self.mad.generator.get_state()}
+        if self.mad.trainable:
+            state["mad_replay_cursor"] = self.mad.replay.cursor()
+        return state
 
     def load_local_state(self, state: dict) -> None:
         super().load_local_state(state)
@@ -108,7 +111,8 @@ class MADPerception:
         self.mad.load_state_dict(payload["mad"])  # (before the local state: it may hold an older run's generator)
         super()._load(payload, path)
         if self.mad.trainable:
-            load_replay(self.run_dir, self.world, self.mad.replay, self.env.device)
+            cursor = rank_state(payload, self.world, path).get("mad_replay_cursor")
+            load_replay(self.run_dir, self.world, self.mad.replay, self.env.device, cursor)
 
 
 class MADPPOTrainer(MADPerception, PPOTrainer):

@@ -194,6 +194,29 @@ class Replay:
             out["depth"] = out["depth"].float()
         return out
 
+    def cursor(self) -> dict[str, Tensor]:
+        """Where writing stands (entries written and the next slot, per env): a checkpoint keeps it so that a
+        replay saved after that checkpoint can be :meth:`rewind`-ed to it."""
+        return {"count": self.count.clone(), "position": self.position.clone()}
+
+    def rewind(self, cursor: dict[str, Tensor]) -> bool:
+        """Forget the entries written since ``cursor`` (:meth:`cursor` of this replay, earlier): a run killed
+        between writing its replay and its checkpoint resumes from a replay ahead of the checkpoint. True when that
+        restores the replay as it was at ``cursor``; False when it cannot: entries written since overwrote older
+        ones (the replay is rewound anyway, holding those newer entries in their slots), or the replay is behind
+        ``cursor`` (left as it is)."""
+        count, position = cursor["count"].to(self.device), cursor["position"].to(self.device)
+        if count.shape != self.count.shape or bool((self.count < count).any()):
+            return False
+        overwritten = bool(((self.count > self.length) & (self.count > count)).any())
+        if not overwritten:  # the slots written since were empty before: empty them again
+            unwritten = torch.arange(self.length, device=self.device) >= count[:, None]  # [n_envs, L]
+            for value in self.data.values():
+                value[unwritten] = 0
+        self.count.copy_(count)
+        self.position.copy_(position)
+        return not overwritten
+
     def state_dict(self) -> dict[str, Tensor]:
         """The slots written so far (fields [n_envs, filled, ...]: a replay saved early in a run is only as large as
         what it holds) and the entries written per env (the write positions follow from them)."""

@@ -7,6 +7,7 @@ import math
 import signal
 import threading
 import time
+import warnings
 from collections.abc import Callable
 from contextlib import contextmanager
 from pathlib import Path
@@ -79,11 +80,22 @@ def save_replay(run_dir: Path, world: World, replay) -> None:
     save_checkpoint(replay_path(run_dir, world), {"kind": "replay", "replay": replay.state_dict()})
 
 
-def load_replay(run_dir: Path, world: World, replay, device: torch.device) -> None:
-    """Fill ``replay`` from this rank's saved replay, if the run wrote one."""
+def load_replay(run_dir: Path, world: World, replay, device: torch.device, cursor: dict | None = None) -> None:
+    """Fill ``replay`` from this rank's saved replay, if the run wrote one, and rewind it to ``cursor`` (the
+    replay's :meth:`~mad.algos.replay.Replay.cursor` the checkpoint recorded; None in checkpoints written before
+    it was kept): the replay is written first, so a run killed between the two writes left it ahead of the
+    checkpoint. Warns where the entries written since cannot be taken back exactly."""
     path = replay_path(run_dir, world)
-    if path.is_file():
-        replay.load_state_dict(load_checkpoint(path, device)["replay"])
+    if not path.is_file():
+        return
+    replay.load_state_dict(load_checkpoint(path, device)["replay"])
+    if cursor is not None and not torch.equal(replay.count.cpu(), cursor["count"].cpu()) and not replay.rewind(cursor):
+        warnings.warn(
+            f"{str(path)!r} does not match its checkpoint (the run was stopped between writing the two, or the files "
+            "come from different saves): resuming with the replay as it is, so the run no longer repeats the "
+            "uninterrupted one exactly",
+            stacklevel=2,
+        )
 
 
 def rank_state(payload: dict, world: World, path: Path) -> dict:

@@ -287,6 +287,7 @@ class WorldModelTrainer:
             "generator": self.generator.get_state(),
             "env_state": self.env.state_dict(),
             "collector_state": self.collector.state_dict(),
+            "replay_cursor": self.replay.cursor(),  # (the replay is written first: see load_replay)
         }
 
     def load_local_state(self, state: dict) -> None:
@@ -328,8 +329,9 @@ class WorldModelTrainer:
         self.train_seconds = float(payload["train_seconds"])
         self.last_eval_at = int(payload.get("last_eval_at", self.env_steps))
         self.pending = list(payload.get("pending_metrics", []))
-        load_replay(self.run_dir, self.world, self.replay, self.env.device)
-        self.load_local_state(rank_state(payload, self.world, path))
+        state = rank_state(payload, self.world, path)
+        load_replay(self.run_dir, self.world, self.replay, self.env.device, state.get("replay_cursor"))
+        self.load_local_state(state)
 
     # --------------------------------------------------------------------------------------------- training
     def update(self) -> dict[str, torch.Tensor]:

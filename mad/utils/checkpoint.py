@@ -55,6 +55,7 @@ def load_checkpoint(
 TRAINING_STATE = (
     *("optimizer", "optimizers", "agent_optimizer", "rng", "generator", "pending_metrics"),
     *("env_state", "collector_state", "episode_stats", "acting_state"),  # what an exact resume goes on from
+    *("replay_cursor", "mad_replay_cursor"),
 )
 
 

@@ -5,7 +5,9 @@ collected about N/2, then resumed from the checkpoint the stop wrote. The oracle
 parameters, optimiser moments, counters, replay, validation rank and logged metrics (all but the wall-clock
 figures). What has to survive the stop: the envs' running episodes, counters, visibility history and episodes
 drawn ahead, the behaviour policy's state (posterior, previous action, scripted noise), the RNG streams, the
-updates not yet logged, the episode statistics and the evaluation schedule.
+updates not yet logged, the episode statistics and the evaluation schedule; and, where the run was killed
+between writing its replay and its checkpoint (emulated: the replay on disk a few entries ahead), the replay as
+the checkpoint saw it.
 """
 
 from __future__ import annotations
@@ -16,7 +18,7 @@ import pytest
 import torch
 
 from mad.algos.registry import ALGORITHMS
-from mad.algos.run import CHECKPOINT
+from mad.algos.run import CHECKPOINT, REPLAY, save_replay
 from mad.algos.world_model_trainer import WorldModelTrainConfig, WorldModelTrainer
 from mad.config import load_config
 from mad.utils.checkpoint import load_checkpoint
@@ -61,6 +63,20 @@ def _stop_at(trainer, env_steps: int) -> None:
     setattr(owner, name, step_then_stop)
 
 
+def _tear_the_last_save(cfg, trainer_class, run_dir) -> None:
+    """Leave the run's replay a few entries ahead of its checkpoint, as a run killed after writing its replay and
+    before its checkpoint does (the resume must take them back)."""
+    trainer = trainer_class(cfg, run_dir, resume=True)
+    replay = trainer.mad.replay if hasattr(trainer, "mad") else getattr(trainer, "replay", None)
+    if replay is None or not (run_dir / REPLAY).is_file():
+        return
+    entry = {key: torch.ones_like(value[:, 0]) for key, value in replay.data.items()}
+    entry.update({key: torch.ones(replay.n_envs, replay.n_voxels, dtype=torch.bool) for key in replay.map_keys})
+    for _ in range(3):
+        replay.add(entry)
+    save_replay(run_dir, trainer.world, replay)
+
+
 def _records(run_dir) -> list[dict]:
     return [{k: v for k, v in r.items() if k not in WALL_CLOCK} for r in read_metrics(run_dir / "metrics.jsonl")]
 
@@ -97,6 +113,7 @@ def test_a_killed_and_resumed_run_trains_as_the_uninterrupted_one(tmp_path, lear
     killed.train(progress=False)
     stopped_at = load_checkpoint(tmp_path / "split" / CHECKPOINT)["env_steps"]
     assert cfg.env_steps // 2 <= stopped_at < cfg.env_steps  # (stopped half way, not at the end)
+    _tear_the_last_save(cfg, trainer_class, tmp_path / "split")
     resumed = trainer_class(cfg, tmp_path / "split", resume=True)
     resumed.train(progress=False)
 

@@ -118,6 +118,35 @@ def test_state_dict_round_trip(steps):
     _same_draws(replay, stale)
 
 
+@given(st.integers(1, 19), st.integers(1, 30), st.booleans())
+@settings(max_examples=30, deadline=None)
+def test_rewind_takes_back_the_entries_written_since_the_cursor(before, since, partial):
+    """A replay written past a checkpoint's cursor (a run killed between the two writes) rewinds to the replay as
+    it was at the cursor: the same state and draws, and the same replay after the same later writes; once the
+    entries written since had wrapped over older ones (20 entries per env here), it says it cannot."""
+    replay, reference = _filled(_replay(), before), _filled(_replay(), before)
+    cursor = replay.cursor()
+    for step in range(since):  # (some adds for one env only, as the fixed-shape collector writes)
+        where = torch.tensor([True, step % 2 == 0, True]) if partial else None
+        replay.add(_entry(3, 100 + step, torch.zeros(3, dtype=torch.bool)), where)
+    exact = replay.rewind(cursor)
+    assert exact == (before + since <= 20)
+    assert torch.equal(replay.count, reference.count) and torch.equal(replay.position, reference.position)
+    if exact:
+        state, expected = replay.state_dict(), reference.state_dict()
+        assert state.keys() == expected.keys() and all(torch.equal(state[k], expected[k]) for k in state)
+        for later in (replay, reference):
+            _filled(later, 5)
+        _same_draws(replay, reference)
+
+
+def test_rewind_refuses_a_replay_behind_the_cursor():
+    replay = _filled(_replay(), 8)
+    ahead = _filled(_replay(), 12).cursor()
+    assert not replay.rewind(ahead)
+    assert replay.count.tolist() == [8, 8, 8]
+
+
 def test_state_dict_holds_only_the_written_slots():
     replay = _filled(_replay(capacity=3 * 1000), 7)
     state = replay.state_dict()
