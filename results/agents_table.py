@@ -68,8 +68,8 @@ ROWS = [  # folder, note shown beside it (the README's order)
     ),
     (
         "mad-dreamer-cpu-walls-curriculum50-n64-s1-120min",
-        "that run resumed to 120 minutes, `pretrained/mad-dreamer-cpu.pt` (its float16 copy: 31 / 25 %, 66 / 66 %); "
-        "latent mode; sampled",
+        "that run resumed to 120 minutes, `pretrained/mad-dreamer-cpu.pt` until 9150c10 (its float16 copy: 31 / 25 %, "
+        "66 / 66 %); latent mode; sampled",
     ),
     ("mad-dreamer-cpu-walls-curriculum50-n64-s0", "the 64-env recipe, seed 0, 60 minutes; latent mode; sampled"),
     (
@@ -227,6 +227,11 @@ ROWS = [  # folder, note shown beside it (the README's order)
         "steps; `best.pt` (400 k); latent mode; sampled",
     ),
     ("mad-dreamer-cpu-minstd10-s2", "the same, seed 2; `best.pt` (400 k); latent mode; sampled"),
+    (
+        "mad-dreamer-cpu-arrival30-s0",
+        "the default with the arrival bonus at 30 (`env.reward.arrival=30`), to 400 k env steps; `best.pt` (375 k), "
+        "`pretrained/mad-dreamer-cpu.pt` (its float16 copy: 47 / 42 %, 91 / 91 %); latent mode; sampled",
+    ),
 ]
 OUTCOMES = ("success_rate", "collision_rate", "out_of_arena_rate", "time_out_rate")
 

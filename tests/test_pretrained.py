@@ -20,7 +20,7 @@ PRETRAINED = Path(__file__).resolve().parents[1] / "pretrained" / "mad-dreamer-c
 def test_shipped_agent_loads_with_weights_only_and_reaches_forest_targets():
     """``pretrained/mad-dreamer-cpu.pt``: a slim MAD-Dreamer (grid-reconstructing world model) that the safe loader
     reads and that, on sampled latents, reaches the target through held-out forest-20 scenes at 5 m/s in some of 4
-    episodes (66 % of 64), with the evaluation's settings (no side margin, no walls, no curriculum)."""
+    episodes (91 % of 64), with the evaluation's settings (no side margin, no walls, no curriculum)."""
     payload = torch.load(PRETRAINED, map_location="cpu", weights_only=True)
     assert payload["kind"] == "dreamer" and payload["slim"]
     assert PRETRAINED.stat().st_size < 10 * 2**20
