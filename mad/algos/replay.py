@@ -194,27 +194,29 @@ class Replay:
             out["depth"] = out["depth"].float()
         return out
 
-    def cursor(self) -> dict[str, Tensor]:
-        """Where writing stands (entries written and the next slot, per env): a checkpoint keeps it so that a
-        replay saved after that checkpoint can be :meth:`rewind`-ed to it."""
-        return {"count": self.count.clone(), "position": self.position.clone()}
+    def cursor(self) -> Tensor:
+        """Where writing stands: the entries written per env [n_envs] (the next slots follow from them). A
+        checkpoint keeps it so that a replay saved after that checkpoint can be :meth:`rewind`-ed to it."""
+        return self.count.clone()
 
-    def rewind(self, cursor: dict[str, Tensor]) -> bool:
+    def rewind(self, cursor: Tensor) -> bool:
         """Forget the entries written since ``cursor`` (:meth:`cursor` of this replay, earlier): a run killed
         between writing its replay and its checkpoint resumes from a replay ahead of the checkpoint. True when that
-        restores the replay as it was at ``cursor``; False when it cannot: entries written since overwrote older
-        ones (the replay is rewound anyway, holding those newer entries in their slots), or the replay is behind
-        ``cursor`` (left as it is)."""
-        count, position = cursor["count"].to(self.device), cursor["position"].to(self.device)
+        restores the replay as it was at ``cursor`` (or nothing was written since); False when it cannot: entries
+        written since overwrote older ones (the replay is rewound anyway, holding those newer entries in their
+        slots), or the replay is behind ``cursor`` (left as it is)."""
+        count = cursor.to(self.device)
         if count.shape != self.count.shape or bool((self.count < count).any()):
             return False
+        if torch.equal(count, self.count):
+            return True
         overwritten = bool(((self.count > self.length) & (self.count > count)).any())
         if not overwritten:  # the slots written since were empty before: empty them again
             unwritten = torch.arange(self.length, device=self.device) >= count[:, None]  # [n_envs, L]
             for value in self.data.values():
                 value[unwritten] = 0
         self.count.copy_(count)
-        self.position.copy_(position)
+        self.position.copy_(count % self.length)
         return not overwritten
 
     def state_dict(self) -> dict[str, Tensor]:

@@ -80,7 +80,7 @@ def save_replay(run_dir: Path, world: World, replay) -> None:
     save_checkpoint(replay_path(run_dir, world), {"kind": "replay", "replay": replay.state_dict()})
 
 
-def load_replay(run_dir: Path, world: World, replay, device: torch.device, cursor: dict | None = None) -> None:
+def load_replay(run_dir: Path, world: World, replay, device: torch.device, cursor: Tensor | None = None) -> None:
     """Fill ``replay`` from this rank's saved replay, if the run wrote one, and rewind it to ``cursor`` (the
     replay's :meth:`~mad.algos.replay.Replay.cursor` the checkpoint recorded; None in checkpoints written before
     it was kept): the replay is written first, so a run killed between the two writes left it ahead of the
@@ -89,7 +89,7 @@ def load_replay(run_dir: Path, world: World, replay, device: torch.device, curso
     if not path.is_file():
         return
     replay.load_state_dict(load_checkpoint(path, device)["replay"])
-    if cursor is not None and not torch.equal(replay.count.cpu(), cursor["count"].cpu()) and not replay.rewind(cursor):
+    if cursor is not None and not replay.rewind(cursor):
         warnings.warn(
             f"{str(path)!r} does not match its checkpoint (the run was stopped between writing the two, or the files "
             "come from different saves): resuming with the replay as it is, so the run no longer repeats the "
