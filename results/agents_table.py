@@ -232,6 +232,7 @@ ROWS = [  # folder, note shown beside it (the README's order)
         "the default with the arrival bonus at 30 (`env.reward.arrival=30`), to 400 k env steps; `best.pt` (375 k), "
         "`pretrained/mad-dreamer-cpu.pt` (its float16 copy: 47 / 42 %, 91 / 91 %); latent mode; sampled",
     ),
+    ("mad-dreamer-cpu-arrival30-s1", "the same, seed 1; `best.pt` (325 k); latent mode; sampled"),
     ("mad-dreamer-cpu-arrival30-s2", "the same, seed 2; `best.pt` (250 k); latent mode; sampled"),
 ]
 OUTCOMES = ("success_rate", "collision_rate", "out_of_arena_rate", "time_out_rate")

@@ -95,12 +95,13 @@ def test_ranks_get_their_share_of_the_envs_and_their_own_seeds():
         World(0, 4).local_env(NavigationConfig(n_envs=6))
 
 
+SHORT_MODEL_RUN = ["env_steps=96", "prefill=64", "eval_envs=2", "eval_steps=20"]  # a few updates after the prefill
 CLI_RUNS = {  # the other learners and mad train-wm, each a short 2-rank launch of the mad command (tiny presets)
-    "shac": (["train", "--algo", "shac"], []),
-    "mad-ppo": (["train", "--algo", "mad-ppo"], []),
-    "mad-shac": (["train", "--algo", "mad-shac"], []),
-    "dreamer": (["train", "--algo", "dreamer"], ["env_steps=400"]),
-    "wm": (["train-wm"], ["env_steps=400"]),
+    "shac": (["train", "--algo", "shac"], ["env_steps=128"]),
+    "mad-ppo": (["train", "--algo", "mad-ppo"], ["env_steps=256", "mad.prefill=64"]),
+    "mad-shac": (["train", "--algo", "mad-shac"], ["env_steps=128", "mad.prefill=64"]),
+    "dreamer": (["train", "--algo", "dreamer"], [*SHORT_MODEL_RUN, "agent.starts=8"]),
+    "wm": (["train-wm"], SHORT_MODEL_RUN),
 }
 
 

@@ -363,14 +363,14 @@ DYNAMICS_RECIPE = [  # the trivial-task Dreamer recipe (docs/agents.md)
     "env.n_envs=8",
     "agent.actor_gradient=dynamics",
     "agent.gamma=0.95",
-    "agent.starts=128",
+    "agent.starts=64",
     "agent.horizon=16",
     "agent.actor_lr=3e-4",
     "replay.terminal_fraction=0.25",
     "replay.capacity=20000",
-    "batch_size=16",
+    "batch_size=8",
     "sequence_length=16",
-    "replay_ratio=32",
+    "replay_ratio=16",
     "env_steps=12000",
     "eval_every=100000",
     "validation.every=500",
@@ -387,22 +387,22 @@ DYNAMICS_RECIPE = [  # the trivial-task Dreamer recipe (docs/agents.md)
     ],
     ids=["dreamer", "mad-dreamer"],
 )
-@pytest.mark.learning(minutes=6)
+@pytest.mark.learning(minutes=5)
 def test_dreamer_learns_to_fly_to_a_near_target(tmp_path, trivial_task, algo, weights, learning_seed, learning_record):
-    """End to end in about five minutes on one core: collect, train the world model online, train the actor in
+    """End to end in about four minutes on one core: collect, train the world model online, train the actor in
     imagination only (the dynamics gradient), act on the posterior. The untrained actor hovers 4.48 m from the
-    target; after 1,675 updates (12,000 env steps) the agent that did best on validation flights (``best.pt``,
-    every 500 env steps, scenes never trained on) flies toward it on the held-out scenes without crashing
-    (asserted: final distance < 2.91 m, no more than 2 of 16 crashes or exits). Sweeps, seeds 0-7, final distance
-    in m (arrivals of 16): on an Intel CPU after 8,000 env steps, DreamerV3 0.53 / 0.81 / 0.48 / 0.49 / 2.71 /
-    0.49 / 1.51 / 1.49 (13 / 9 / 15 / 16 / 0 / 15 / 3 / 0), MAD-Dreamer (the cpu preset's loss weights: maps x0.01,
-    sensory x1000) 0.96 / 0.68 / 0.49 / 0.50 / 0.84 / 0.50 / 0.49 / 0.62 (8 / 13 / 16 / 11 / 2 / 14 / 16 / 15); on
-    an AVX2-only AMD CPU (other rounding, other trajectories) MAD-Dreamer seed 0 found no agent better than hovering
-    by 8,000 (best.pt the untrained one, 4.48 m), and after 12,000 MAD-Dreamer scored 0.72 / 0.46 / 0.48 / 0.68 /
-    0.50 / 0.47 / 0.49 / 0.49 (0 / 16 / 16 / 12 / 15 / 15 / 16 / 16), DreamerV3 seeds 0 / 1 0.50 / 0.82 (15 / 10),
-    no crash. The last checkpoint instead, even
-    after 12,000 env steps, ended MAD-Dreamer seed 5 at 5.19 m and DreamerV3 seed 5 at 2.52 m, circling: the
-    policies swing around the target from one checkpoint to the next (docs/agents.md)."""
+    target; after 1,675 updates (12,000 env steps; batches of 8 sequences of 16 steps, imagination from 64 starts)
+    the agent that did best on validation flights (``best.pt``, every 500 env steps, scenes never trained on) flies
+    toward it on the held-out scenes without crashing (asserted: final distance < 2.91 m, no more than 2 of 16
+    crashes or exits). Sweep on an AVX2-only AMD CPU, seeds 0-7, final distance in m (arrivals of 16): MAD-Dreamer
+    (the cpu preset's loss weights: maps x0.01, sensory x1000) 0.47 / 0.48 / 0.49 / 0.49 / 0.48 / 0.55 / 0.49 /
+    0.53 (16 / 15 / 16 / 16 / 16 / 14 / 16 / 15), DreamerV3 0.80 / 0.68 / 0.54 / 0.49 / 0.52 / 0.49 / 0.49 / 1.16
+    (6 / 13 / 14 / 16 / 14 / 16 / 16 / 12), no crash; 210-280 s each on a core (the recipe before, batches of 16 x
+    16 from 128 starts at replay ratio 32: ~360 s, MAD-Dreamer 0.46-0.72
+    m). Halving the sequences too (8 x 8, replay ratio 8) left MAD-Dreamer seeds 1 / 2 / 4 at 2.87 / 4.03 / 4.48 m.
+    The last checkpoint instead of ``best.pt`` ended, in an older sweep, MAD-Dreamer seed 5 at 5.19 m and DreamerV3
+    seed 5 at 2.52 m, circling: the policies swing around the target from one checkpoint to the next
+    (docs/agents.md)."""
     overrides = [*trivial_task.overrides, *DYNAMICS_RECIPE, *weights, *trivial_task.seeded(learning_seed)]
     cfg = load_config(DreamerTrainConfig, f"{algo}/tiny", overrides)
     before, after = trivial_task.before_and_after(DreamerTrainer(cfg, tmp_path / "run"), checkpoint=BEST)
