@@ -8,6 +8,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from filelock import FileLock
 
 from mad.algos.ppo_trainer import PPOTrainConfig, PPOTrainer
 from mad.config import ConfigError, load_config
@@ -17,19 +18,29 @@ from mad.utils.distributed import SEED_STRIDE, World, init_world
 WORKER = Path(__file__).with_name("distributed_worker.py")
 
 
-def launch(ranks: int, out: Path) -> dict:
+def launch(ranks: int, out: Path) -> None:
+    """``torchrun`` the worker on ``ranks`` processes; rank 0 writes ``out/ws<ranks>.pt``."""
     out.mkdir(parents=True)
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     command = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={ranks}"]
     done = subprocess.run([*command, str(WORKER), str(out)], env=env, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
-    return torch.load(out / f"ws{ranks}.pt")
 
 
-@pytest.fixture(scope="module")
-def launches(tmp_path_factory) -> dict[int, dict]:
-    root = tmp_path_factory.mktemp("distributed")
-    return {ranks: {**launch(ranks, root / f"ws{ranks}"), "root": root / f"ws{ranks}"} for ranks in (1, 2)}
+@pytest.fixture(scope="session")
+def launches(tmp_path_factory, worker_id) -> dict[int, dict]:
+    """The 1- and 2-rank launches, once per test session: pytest-xdist workers share them through the session's
+    temporary folder (under a lock, the first worker to get there launches and the others read its results)."""
+    shared = worker_id != "master"  # under xdist, each worker's base folder sits in the session's
+    root = tmp_path_factory.getbasetemp().parent / "distributed" if shared else tmp_path_factory.mktemp("distributed")
+    with FileLock(f"{root}.lock"):
+        if not (root / "done").is_file():
+            for ranks in (1, 2):
+                launch(ranks, root / f"ws{ranks}")
+            (root / "done").touch()
+    return {
+        ranks: {**torch.load(root / f"ws{ranks}" / f"ws{ranks}.pt"), "root": root / f"ws{ranks}"} for ranks in (1, 2)
+    }
 
 
 ALGOS = ("ppo", "mad-dreamer")

@@ -399,7 +399,8 @@ def test_dreamer_learns_to_fly_to_a_near_target(tmp_path, trivial_task, algo, we
     0.53 (16 / 15 / 16 / 16 / 16 / 14 / 16 / 15), DreamerV3 0.80 / 0.68 / 0.54 / 0.49 / 0.52 / 0.49 / 0.49 / 1.16
     (6 / 13 / 14 / 16 / 14 / 16 / 16 / 12), no crash; 210-280 s each on a core (the recipe before, batches of 16 x
     16 from 128 starts at replay ratio 32: ~360 s, MAD-Dreamer 0.46-0.72
-    m). Halving the sequences too (8 x 8, replay ratio 8) left MAD-Dreamer seeds 1 / 2 / 4 at 2.87 / 4.03 / 4.48 m.
+    m). Halving the sequences too (8 x 8, replay ratio 8) left MAD-Dreamer seeds 1 / 2 / 4 at 2.87 / 4.03 / 4.48 m;
+    8,000 env steps on these batches left seed 3 at 5.55 m (14 of 16 crashes or exits) and seed 5 at 2.62 m (4).
     The last checkpoint instead of ``best.pt`` ended, in an older sweep, MAD-Dreamer seed 5 at 5.19 m and DreamerV3
     seed 5 at 2.52 m, circling: the policies swing around the target from one checkpoint to the next
     (docs/agents.md)."""
