@@ -1,5 +1,5 @@
-"""Run by ``torchrun --nproc_per_node=W`` from tests/algos/test_distributed.py: PPO's and MAD-Dreamer's updates on
-W ranks. Rank 0 writes ``OUT/ws<W>.pt`` with
+"""Run by ``torchrun --nproc_per_node=W`` from tests/algos/test_distributed.py as ``distributed_worker.py OUT ALGO``:
+the updates of ALGO (``ppo`` or ``mad-dreamer``) on W ranks. Rank 0 writes ``OUT/ws<W>.pt`` with
 
 - ``<algo>/gradients``: the averaged, clipped gradients of each optimiser's first step on a fixed batch that every
   rank builds alike and splits by rows (rank r takes its 1/W share), so a 1-rank and a 2-rank launch can be
@@ -123,14 +123,17 @@ def dreamer_checks(out: Path, world: World) -> dict:
     return {"gradients": gradients, **training_checks(DreamerTrainer, cfg, out / "dreamer", world)}
 
 
-def main(out: Path) -> None:
+CHECKS = {"ppo": ppo_checks, "mad-dreamer": dreamer_checks}
+
+
+def main(out: Path, algo: str) -> None:
     torch.set_num_threads(1)
     world = init_world("cpu")
-    results = {"world_size": world.size, "ppo": ppo_checks(out, world), "mad-dreamer": dreamer_checks(out, world)}
+    results = {"world_size": world.size, algo: CHECKS[algo](out, world)}
     if world.main:
         torch.save(results, out / f"ws{world.size}.pt")
     shutdown()
 
 
 if __name__ == "__main__":
-    main(Path(sys.argv[1]))
+    main(Path(sys.argv[1]), sys.argv[2])

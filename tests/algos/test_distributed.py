@@ -18,69 +18,78 @@ from mad.utils.distributed import SEED_STRIDE, World, init_world
 WORKER = Path(__file__).with_name("distributed_worker.py")
 
 
-def launch(ranks: int, out: Path) -> None:
-    """``torchrun`` the worker on ``ranks`` processes; rank 0 writes ``out/ws<ranks>.pt``."""
+def launch(ranks: int, out: Path, algo: str) -> None:
+    """``torchrun`` the worker for ``algo`` on ``ranks`` processes; rank 0 writes ``out/ws<ranks>.pt``."""
     out.mkdir(parents=True)
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     command = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={ranks}"]
-    done = subprocess.run([*command, str(WORKER), str(out)], env=env, capture_output=True, text=True, timeout=600)
+    done = subprocess.run([*command, str(WORKER), str(out), algo], env=env, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
-
-
-@pytest.fixture(scope="session")
-def launches(tmp_path_factory, worker_id) -> dict[int, dict]:
-    """The 1- and 2-rank launches, once per test session: pytest-xdist workers share them through the session's
-    temporary folder (under a lock, the first worker to get there launches and the others read its results)."""
-    shared = worker_id != "master"  # under xdist, each worker's base folder sits in the session's
-    root = tmp_path_factory.getbasetemp().parent / "distributed" if shared else tmp_path_factory.mktemp("distributed")
-    with FileLock(f"{root}.lock"):
-        if not (root / "done").is_file():
-            for ranks in (1, 2):
-                launch(ranks, root / f"ws{ranks}")
-            (root / "done").touch()
-    return {
-        ranks: {**torch.load(root / f"ws{ranks}" / f"ws{ranks}.pt"), "root": root / f"ws{ranks}"} for ranks in (1, 2)
-    }
 
 
 ALGOS = ("ppo", "mad-dreamer")
 
 
+@pytest.fixture(scope="session")
+def launches(tmp_path_factory, worker_id):
+    """``launches(algo)``: the results {ranks: {...}} of the 1- and 2-rank launches of ``algo``, once per test
+    session. pytest-xdist workers share them through the session's temporary folder, one lock per learner: the
+    first worker to need a learner launches it, a worker that needs the other one launches that meanwhile, and
+    later ones read the results."""
+    shared = worker_id != "master"  # under xdist, each worker's base folder sits in the session's
+    base = tmp_path_factory.getbasetemp().parent / "distributed" if shared else tmp_path_factory.mktemp("distributed")
+
+    def results(algo: str) -> dict[int, dict]:
+        root = base / algo
+        with FileLock(f"{root}.lock"):
+            if not (root / "done").is_file():
+                for ranks in (1, 2):
+                    launch(ranks, root / f"ws{ranks}", algo)
+                (root / "done").touch()
+        return {
+            ranks: {**torch.load(root / f"ws{ranks}" / f"ws{ranks}.pt"), "root": root / f"ws{ranks}"}
+            for ranks in (1, 2)
+        }
+
+    return results
+
+
+# Only the first test of each learner is marked heavy: it launches (first in the schedule, the two learners on
+# the two xdist workers at once); the others read the launches later, when they are done, instead of waiting on a lock.
 @pytest.mark.heavy
 @pytest.mark.parametrize("algo", ALGOS)
 def test_ranks_hold_identical_parameters_after_training_on_their_own_envs(launches, algo):
-    assert launches[2]["world_size"] == 2
-    two = launches[2][algo]
-    assert two["updates"] >= 2
-    assert two["equal_ranks"]
-    before, after, equal = two["resumed"]
+    two = launches(algo)[2]
+    assert two["world_size"] == 2
+    assert two[algo]["updates"] >= 2
+    assert two[algo]["equal_ranks"]
+    before, after, equal = two[algo]["resumed"]
     assert after > before and equal  # resumed at its world size: it trained on, the ranks still agree
 
 
-@pytest.mark.heavy
 @pytest.mark.parametrize("algo", ALGOS)
 def test_two_ranks_with_half_the_batch_each_give_the_single_rank_gradient(launches, algo):
-    one, two = launches[1][algo]["gradients"], launches[2][algo]["gradients"]
+    runs = launches(algo)
+    one, two = runs[1][algo]["gradients"], runs[2][algo]["gradients"]
     assert len(one) == len(two) >= 1  # PPO: one optimiser step; MAD-Dreamer: world model, actor, critic
     for full, split in zip(one, two, strict=True):
         assert full.abs().max() > 0
         torch.testing.assert_close(split, full, rtol=1e-4, atol=1e-6 * float(full.abs().max()))
 
 
-@pytest.mark.heavy
 @pytest.mark.parametrize("algo", ALGOS)
 def test_the_same_seed_and_world_size_train_the_same_parameters_bit_for_bit(launches, algo):
-    assert launches[1][algo]["repeatable"] and launches[2][algo]["repeatable"]
+    runs = launches(algo)
+    assert runs[1][algo]["repeatable"] and runs[2][algo]["repeatable"]
 
 
-@pytest.mark.heavy
 def test_each_rank_saves_its_replay_and_resume_refuses_another_world_size(launches):
-    run = launches[2]["root"] / "dreamer-train-ws2-0"
+    run = launches("mad-dreamer")[2]["root"] / "dreamer-train-ws2-0"
     assert (run / "replay.pt").is_file() and (run / "replay-rank1.pt").is_file()
     payload = torch.load(run / "checkpoint.pt", weights_only=True)
     assert payload["world_size"] == 2 and len(payload["ranks"]) == 1
     assert not torch.equal(payload["rng"]["torch"], payload["ranks"][0]["rng"]["torch"])  # per-rank streams
-    ppo_run = launches[2]["root"] / "ppo-train-ws2-0"
+    ppo_run = launches("ppo")[2]["root"] / "ppo-train-ws2-0"
     cfg = load_config(PPOTrainConfig, ppo_run / "config.yaml")
     with pytest.raises(ConfigError, match=r"saved by a run of 2 rank\(s\).*nproc_per_node=2.*has 1"):
         PPOTrainer(cfg, ppo_run, resume=True)
