@@ -24,13 +24,7 @@ import torch
 
 # isort: on
 
-from mad.envs.navigation import (
-    NavigationConfig,
-    NavigationEnv,
-    navigation_reward,
-    obstacle_clearance,
-    outside_arena,
-)
+from mad.envs.navigation import NavigationConfig, NavigationEnv, score
 from mad.sim import dynamics
 from mad.sim.frames import body_rotation, local_to_world, yaw_rotation
 from mad.sim.geometry import ground_ray_hit
@@ -67,12 +61,8 @@ def split_physics(env: NavigationEnv, steps: int) -> dict[str, float]:
         return dynamics.step(state, command, env.params, cfg.dynamics), command
 
     def reward_only(state, previous_thrust, command):
-        clearance = obstacle_clearance(state.position, env.scene)
-        collided = torch.minimum(state.position[:, 2] - env.scene.ground_height, clearance) <= cfg.drone_radius
-        outside = outside_arena(state.position, env.scene)
-        arrived = ((state.position - env.scene.target).norm(dim=-1) <= cfg.success_radius) & ~collided
-        return navigation_reward(
-            state, previous_thrust, command, collided, outside, arrived, env.scene, env.max_speed, cfg.reward
+        return score(
+            state, previous_thrust, command, env.scene, env.max_speed, cfg.reward, cfg.drone_radius, cfg.success_radius
         )
 
     run_dynamics, run_reward = compiled(dynamics_only), compiled(reward_only)

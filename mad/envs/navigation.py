@@ -257,15 +257,34 @@ def transition(
     command_local = dynamics.clip_command(action, params)
     command = local_to_world(command_local, yaw_rotation(previous.heading))
     state = dynamics.step(previous, command, params, dynamics_cfg)
+    reward, terms, collided, outside, success, clearance = score(
+        state, previous.thrust, command, scene, max_speed, weights, drone_radius, success_radius
+    )
+    return state, reward, terms, collided, outside, success, clearance.detach()
+
+
+def score(
+    state: QuadState,
+    previous_thrust: Tensor,
+    command: Tensor,
+    scene: Scene,
+    max_speed: Tensor,
+    weights: RewardConfig,
+    drone_radius: float,
+    success_radius: float,
+):
+    """The events and the reward of the state a world-frame ``command`` led to: collision (ground or obstacle
+    within ``drone_radius``), exit, arrival, eq. (3)-(6). Returns (reward, reward terms, collided, outside the arena,
+    reached the target, distance to the nearest obstacle surface [n])."""
     clearance = obstacle_clearance(state.position, scene)  # [n] to the nearest obstacle surface
     collided = torch.minimum(state.position[:, 2] - scene.ground_height, clearance) <= drone_radius
     outside = outside_arena(state.position, scene)
     distance = (state.position - scene.target).detach().norm(dim=-1)
     success = (distance <= success_radius) & ~collided
     reward, terms = navigation_reward(
-        state, previous.thrust, command, collided, outside, success, scene, max_speed, weights
+        state, previous_thrust, command, collided, outside, success, scene, max_speed, weights
     )
-    return state, reward, terms, collided, outside, success, clearance.detach()
+    return reward, terms, collided, outside, success, clearance
 
 
 def state_observation(state: QuadState, scene: Scene, max_speed: Tensor, n_obstacles: int) -> tuple[Tensor, Tensor]:

@@ -1,6 +1,7 @@
 """Data-parallel training (mad.utils.distributed): ``torchrun`` launches of 1 and 2 ranks on gloo, compared
 (tests/algos/distributed_worker.py does the training); and the single-process rules of the world helpers."""
 
+import functools
 import os
 import subprocess
 import sys
@@ -39,6 +40,7 @@ def launches(tmp_path_factory, worker_id):
     shared = worker_id != "master"  # under xdist, each worker's base folder sits in the session's
     base = tmp_path_factory.getbasetemp().parent / "distributed" if shared else tmp_path_factory.mktemp("distributed")
 
+    @functools.cache
     def results(algo: str) -> dict[int, dict]:
         root = base / algo
         with FileLock(f"{root}.lock"):
