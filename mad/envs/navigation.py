@@ -49,7 +49,7 @@ EPISODE_SUMS = ("episode_step", "episode_return", "path_length", "arrival_step",
 EPISODE_STATE = ("scene", "params", "mount", "max_speed", "state", *EPISODE_SUMS, "min_clearance")  # per env
 REWARD_TERMS = (
     "survival", "collision", "velocity", "position", "height", "approach", "avoid", "jerk", "exit", "progress",
-    "arrival",
+    "arrival", "proximity",
 )  # fmt: skip
 
 
@@ -75,6 +75,14 @@ class RewardConfig:
     under the hold rule every step spent there. Why: ``position`` (exp(-distance)) pays a hover a metre from the
     target almost what it pays the arrival, and the ``cpu`` MAD-Dreamers' flights settled 1-3 m short of it. Alone
     it did not stop that; the ``cpu`` preset adopts it with a 0.99 discount (docs/agents.md).
+
+    ``proximity`` is not in the paper either (default 0): the weight of ``-max(0, 1 - clearance /
+    proximity_distance)`` per step, the share of ``proximity_distance`` (m) by which the drone's centre is inside
+    it, to the nearest obstacle surface (the ground not counted). Why: the ``cpu`` MAD-Dreamers end half their
+    cluttered flights in a collision, and their world models foresee a crash poorly (under 0.66 probability one
+    step ahead, its penalty predicted 3-6x too small, README "Termination foresight"); a penalty that ramps up with
+    the position relative to the obstacles, which the occupancy map holds, is a smooth target for the reward head
+    and a gradient away from obstacles for the dynamics-gradient actor before the crash.
     """
 
     survival: float = 0.3
@@ -89,11 +97,14 @@ class RewardConfig:
     progress: float = 0.0
     progress_capped: bool = False  # the progress rate at most the target speed |v_tar| (see above)
     arrival: float = 0.0
+    proximity: float = 0.0
+    proximity_distance: float = 1.0  # clearance (m) below which the proximity term charges (see above)
 
     def __post_init__(self) -> None:
         for name in REWARD_TERMS:
             check_range(f"reward.{name}", getattr(self, name), 0.0, 1e3)
         check_bool("reward.progress_capped", self.progress_capped)
+        check_range("reward.proximity_distance", self.proximity_distance, 1e-3, 100.0)
 
 
 @dataclass
@@ -176,11 +187,14 @@ def navigation_reward(
     scene: Scene,
     max_speed: Tensor,
     weights: RewardConfig,
+    clearance: Tensor | None = None,
 ) -> tuple[Tensor, dict[str, Tensor]]:
-    """Paper eq. (3)-(6), plus the exit, progress and arrival terms, for the transition that ended in ``state``
-    (``collided``, ``outside`` the arena, ``arrived`` at the target [n] bool); returns (total [n], unweighted
-    terms)."""
+    """Paper eq. (3)-(6), plus the exit, progress, arrival and proximity terms, for the transition that ended in
+    ``state`` (``collided``, ``outside`` the arena, ``arrived`` at the target [n] bool; ``clearance`` [n] to the
+    nearest obstacle surface, computed here when not given); returns (total [n], unweighted terms)."""
     p, v = state.position, state.velocity
+    if clearance is None:
+        clearance = obstacle_clearance(p, scene)
     target = scene.target
     desired = target_velocity(p, target, max_speed)
     progress = (v * (target - p)).sum(-1) / safe_norm(target - p)
@@ -196,6 +210,7 @@ def navigation_reward(
         "jerk": -((command - previous_thrust) ** 2).sum(-1),
         "progress": progress,
         "arrival": arrived.to(p.dtype),
+        "proximity": -torch.clamp(1.0 - clearance / weights.proximity_distance, min=0.0),
     }
     terms["approach"], terms["avoid"] = approach_avoid(p, v, scene)
     total = terms["survival"] + sum(getattr(weights, name) * terms[name] for name in REWARD_TERMS[1:])
@@ -282,7 +297,7 @@ def score(
     distance = (state.position - scene.target).detach().norm(dim=-1)
     success = (distance <= success_radius) & ~collided
     reward, terms = navigation_reward(
-        state, previous_thrust, command, collided, outside, success, scene, max_speed, weights
+        state, previous_thrust, command, collided, outside, success, scene, max_speed, weights, clearance
     )
     return reward, terms, collided, outside, success, clearance
 

@@ -770,6 +770,42 @@ def test_capped_progress_pays_at_most_the_target_speed(offset, velocity, expecte
     )
 
 
+@pytest.mark.parametrize(
+    ("x", "expected"),
+    [
+        (3.0, 0.0),  # 2 m from the sphere's surface: outside the 1.5 m band, free
+        (1.0 + 1.5, 0.0),  # exactly at the band's edge
+        (1.0 + 0.75, -0.5),  # half way in
+        (1.0 + 0.3, -0.8),  # 0.3 m from the surface
+        (1.0, -1.0),  # on the surface
+    ],
+)
+def test_proximity_term_ramps_with_the_clearance_to_the_nearest_surface(x, expected):
+    """A unit sphere at the origin, a 1.5 m band: the term is -(1 - clearance / 1.5) inside the band, 0 outside;
+    the nearest of two obstacles counts, the ground does not (1 m below the drone), and it enters the total with
+    its weight only."""
+    scene = sphere_scene([(0.0, 0.0, 2.0), (20.0, 0.0, 2.0)], [1.0, 1.0], TARGET, 1)
+    hover = torch.tensor([[0.0, 0.0, 9.81]], dtype=F64)
+    p = torch.tensor([[x, 0.0, 2.0]], dtype=F64)
+    state = QuadState(p, torch.zeros(1, 3, dtype=F64), hover, torch.tensor([[1.0, 0.0]], dtype=F64))
+    no = torch.zeros(1, dtype=torch.bool)
+    v_max = torch.tensor([3.0], dtype=F64)
+    band = RewardConfig(proximity_distance=1.5)
+    plain, terms = navigation_reward(state, hover, hover, no, no, no, scene, v_max, band)
+    weighted, _ = navigation_reward(
+        state, hover, hover, no, no, no, scene, v_max, dataclasses.replace(band, proximity=2.0)
+    )
+    assert terms["proximity"].item() == pytest.approx(expected, abs=1e-9)
+    assert (weighted - plain).item() == pytest.approx(2.0 * expected, abs=1e-9)
+    _, free = navigation_reward(state, hover, hover, no, no, no, sphere_scene([], [], TARGET, 1), v_max, band)
+    assert free["proximity"].item() == 0.0  # no obstacle: infinite clearance
+
+
+def test_proximity_distance_out_of_range_names_the_field():
+    with pytest.raises(ConfigError, match=r"reward.proximity_distance"):
+        RewardConfig(proximity_distance=0.0)
+
+
 @pytest.mark.skipif(torch.cuda.is_available(), reason="the error is for machines without CUDA")
 def test_asking_for_cuda_without_a_gpu_names_the_field():
     with pytest.raises(ConfigError, match=r"env.device='cuda': no CUDA device is available"):
