@@ -47,6 +47,10 @@ class DreamerTrainConfig(WorldModelTrainConfig):
 
     BEHAVIOURS: ClassVar[tuple[str, ...]] = ("actor", *POLICIES)
 
+    @property
+    def validates(self) -> bool:
+        return self.validation.every > 0
+
     def __post_init__(self) -> None:
         super().__post_init__()
         check_choice("prefill_behaviour", self.prefill_behaviour, self.BEHAVIOURS)
@@ -91,6 +95,11 @@ class DreamerTrainer(WorldModelTrainer):
         self.agent = ActorCritic(self.cfg.agent, features, actions, hover_action(self.env)).to(self.env.device)
         self.starts = self.world.share("agent.starts", self.cfg.agent.starts)  # this rank's imagined rollouts
         self.validator = Validator(self.cfg.validation, self.cfg.env, self.run_dir)
+        if self.cfg.env.curriculum.gated and self.world.parallel:
+            raise ConfigError(
+                "env.curriculum.best_headroom needs a single rank (validation flies on rank 0 only); "
+                f"this launch has {self.world.size}"
+            )
 
     def modules(self) -> dict[str, torch.nn.Module]:
         return {**super().modules(), "agent": self.agent}
@@ -109,10 +118,12 @@ class DreamerTrainer(WorldModelTrainer):
         self.model.eval()
         self.agent.eval()
         try:
-            return validator.validate(self.env_steps, policy, self.payload)
+            logged = validator.validate(self.env_steps, policy, self.payload)
         finally:
             self.model.train()
             self.agent.train()
+        self.env.gate_curriculum(bool(logged["validation/improved"]))
+        return logged
 
     def optimizers(self) -> list[tuple[torch.optim.Optimizer, float]]:
         agent = self.cfg.agent

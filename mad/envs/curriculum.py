@@ -6,6 +6,11 @@ configured one (``d = 1``). Every ``window`` finished episodes the success rate 
 is at least ``raise_above``, down when it is below ``lower_below``. Ramped, not one switch: a jump from the easy
 task to the full one (a 30 + 30-minute schedule) crashed the agents for 16 minutes. Not in the paper (its
 ``paper`` presets keep it off); evaluation always flies the configured task.
+
+``best_headroom`` gates the rise on validation flights (a learner with ``validation.every`` > 0): the difficulty
+stays at most that far above the level at which the best validated agent so far was trained, and falls back there
+when it has risen further. Why: the ``cpu`` MAD-Dreamer runs peak on validation and then collapse as training
+success keeps raising the density past what the agent survives (docs/agents.md).
 """
 
 from __future__ import annotations
@@ -28,6 +33,7 @@ class CurriculumConfig:
     lower_below: float = 0.1  # ... below this lowers it
     obstacles: tuple[float, float] = (0.1, 1.0)  # fraction of the scene's obstacles kept at difficulty 0 and 1
     speed: tuple[float, float] = (0.5, 1.0)  # scale of the desired max-speed range at difficulty 0 and 1
+    best_headroom: float | None = None  # validation-gated ceiling above the best agent's level (null: no gate)
 
     def __post_init__(self) -> None:
         check_range("curriculum.start", self.start, 0.0, 1.0)
@@ -41,6 +47,13 @@ class CurriculumConfig:
             )
         check_interval("curriculum.obstacles", self.obstacles, 0.0, 1.0)
         check_interval("curriculum.speed", self.speed, 0.01, 1.0)
+        if self.best_headroom is not None:
+            check_range("curriculum.best_headroom", self.best_headroom, 0.0, 1.0)
+
+    @property
+    def gated(self) -> bool:
+        """Whether validation flights gate the difficulty (``best_headroom``)."""
+        return self.enabled and self.best_headroom is not None
 
 
 class Curriculum:
@@ -52,6 +65,9 @@ class Curriculum:
         self.level = torch.tensor(cfg.start if cfg.enabled else 1.0, dtype=torch.float64, device=device)
         self.episodes = torch.zeros((), dtype=torch.long, device=device)
         self.successes = torch.zeros((), dtype=torch.long, device=device)
+        # the highest difficulty allowed: the best validated level plus the headroom (1 without the gate)
+        headroom = cfg.best_headroom if cfg.gated else 1.0
+        self.ceiling = torch.tensor(min(1.0, float(self.level) + headroom), dtype=torch.float64, device=device)
 
     @property
     def difficulty(self) -> float:
@@ -83,16 +99,37 @@ class Curriculum:
         step = torch.where(
             rate >= self.cfg.raise_above, self.cfg.step, torch.where(rate < self.cfg.lower_below, -self.cfg.step, 0.0)
         )
-        level = torch.where(decide, (self.level + step).clamp(0.0, 1.0), self.level)
+        level = torch.where(decide, torch.minimum((self.level + step).clamp(0.0, 1.0), self.ceiling), self.level)
         changed = level != self.level
         self.level = level
         self.episodes, self.successes = (torch.where(decide, 0, count) for count in (episodes, successes))
         return changed
 
+    def validated(self, improved: bool) -> bool:
+        """Gate on one validation: if the agent ``improved`` on the best so far, the ceiling moves to the current
+        level plus ``best_headroom``; a level above the ceiling falls back to it. Returns whether the difficulty
+        changed (the caller then redraws the episodes not yet started)."""
+        if not self.cfg.gated:
+            return False
+        if improved:
+            self.ceiling.fill_(min(1.0, self.difficulty + self.cfg.best_headroom))
+        lowered = bool(self.level > self.ceiling)
+        if lowered:
+            self.level.copy_(self.ceiling)
+            self.episodes.zero_()
+            self.successes.zero_()
+        return lowered
+
     def state_dict(self) -> dict:
-        return {"difficulty": self.difficulty, "episodes": int(self.episodes), "successes": int(self.successes)}
+        return {
+            "difficulty": self.difficulty,
+            "episodes": int(self.episodes),
+            "successes": int(self.successes),
+            "ceiling": float(self.ceiling),
+        }
 
     def load_state_dict(self, state: dict) -> None:
         self.level.fill_(float(state["difficulty"]))
         self.episodes.fill_(int(state["episodes"]))
         self.successes.fill_(int(state["successes"]))
+        self.ceiling.fill_(float(state.get("ceiling", 1.0)))  # (runs from before the gate have none)

@@ -640,6 +640,12 @@ class NavigationEnv:
         self.curriculum.load_state_dict(state)
         self._pool = None
 
+    def gate_curriculum(self, improved: bool) -> None:
+        """One validation's verdict for a gated curriculum (:meth:`Curriculum.validated`): a lowered difficulty
+        redraws the episodes not yet started."""
+        if self.curriculum.validated(improved):
+            self._pool = None
+
     def _draw_episodes(self, n: int) -> EpisodeSpec:
         """The next ``n`` episodes of a pool sampled ``n_envs`` at a time: resets of a few envs per step cost a
         slice instead of a generator call; the sequence stays a deterministic function of the seed."""

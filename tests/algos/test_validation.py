@@ -159,3 +159,26 @@ def test_resume_keeps_a_best_checkpoint_written_after_the_last_checkpoint(tmp_pa
     assert validator.best == (0.75, 0.0)
     validator.load_state_dict({"best": None, "last_at": 0})
     assert validator.best == (0.5, -0.3)
+
+
+def test_dreamer_validations_gate_its_curriculum(tmp_path, monkeypatch):
+    """With ``env.curriculum.best_headroom`` the trainer hands each validation's verdict to the env's curriculum:
+    an improvement lifts the ceiling to the current level plus the headroom, a non-improving validation leaves a
+    level above the ceiling at the ceiling."""
+    overrides = ["validation.every=160", "validation.episodes=2", "env.curriculum.enabled=true"]
+    overrides += ["env.curriculum.start=0.6", "env.curriculum.best_headroom=0.1"]
+    trainer = DreamerTrainer(load_config(DreamerTrainConfig, "dreamer/tiny", overrides), tmp_path / "run")
+    curriculum = trainer.env.curriculum
+    assert float(curriculum.ceiling) == pytest.approx(0.7)
+    verdicts = iter([1.0, 0.0])
+    monkeypatch.setattr(
+        trainer.validator, "validate", lambda *args: {"validation/improved": next(verdicts)}, raising=True
+    )
+    curriculum.level.fill_(0.65)
+    trainer.env_steps = trainer.cfg.prefill + 160
+    trainer.validate(final=True)  # improved at 0.65: the ceiling 0.75
+    assert float(curriculum.ceiling) == pytest.approx(0.75) and curriculum.difficulty == pytest.approx(0.65)
+    curriculum.level.fill_(0.9)  # risen past it (as a restored older ceiling would leave it)
+    trainer.env_steps += 160
+    trainer.validate(final=True)
+    assert curriculum.difficulty == pytest.approx(0.75) and float(curriculum.ceiling) == pytest.approx(0.75)

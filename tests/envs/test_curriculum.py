@@ -100,3 +100,57 @@ def test_a_run_resumes_its_curriculum(tmp_path):
     assert reached > 0.0
     resumed = PPOTrainer(dataclasses.replace(cfg, env_steps=512), tmp_path / "run", resume=True)
     assert resumed.env.curriculum.difficulty == reached
+
+
+def test_a_gated_curriculum_stays_within_the_headroom_of_the_best_validated_level():
+    """best_headroom=0.1, step 0.05, every window raising: the level stops at start + 0.1 until a validation
+    improves; an improvement at 0.1 lifts the ceiling to 0.2; a later non-improving validation after the level
+    has reached it changes nothing, and a ceiling below the level pulls the level down to it (the counts restart)."""
+    cfg = CurriculumConfig(
+        enabled=True, start=0.0, step=0.05, window=2, raise_above=0.0, lower_below=0.0, best_headroom=0.1
+    )
+    curriculum = Curriculum(cfg)
+    for _ in range(10):
+        curriculum.record(torch.ones(2, dtype=torch.bool))
+    assert curriculum.difficulty == pytest.approx(0.1)
+    assert not curriculum.validated(improved=True)  # ceiling 0.2, nothing lowered
+    for _ in range(10):
+        curriculum.record(torch.ones(2, dtype=torch.bool))
+    assert curriculum.difficulty == pytest.approx(0.2)
+    assert not curriculum.validated(improved=False) and curriculum.difficulty == pytest.approx(0.2)
+    curriculum.ceiling.fill_(0.15)  # as a checkpoint of an earlier best would restore
+    curriculum.record(torch.ones(1, dtype=torch.bool))  # half a window counted ...
+    assert curriculum.validated(improved=False) and curriculum.difficulty == pytest.approx(0.15)
+    assert int(curriculum.episodes) == 0  # ... and dropped with the lowered level
+    state = curriculum.state_dict()
+    resumed = Curriculum(cfg)
+    resumed.load_state_dict(state)
+    assert resumed.state_dict() == state
+    ungated = Curriculum(dataclasses.replace(cfg, best_headroom=None))
+    assert not ungated.validated(improved=False) and float(ungated.ceiling) == 1.0
+
+
+def test_a_lowered_gate_redraws_the_episodes_not_yet_started():
+    cfg = CurriculumConfig(enabled=True, start=0.8, best_headroom=0.0)
+    env = _env(cfg, n_envs=8)
+    env.reset()
+    env.curriculum.ceiling.fill_(0.0)
+    env.gate_curriculum(improved=False)
+    assert env.curriculum.difficulty == 0.0 and env._pool is None
+
+
+@pytest.mark.parametrize(
+    "algo, overrides, message",
+    [
+        ("ppo", [], "only the Dreamer learners fly"),
+        ("mad-ppo", [], "only the Dreamer learners fly"),
+        ("mad-dreamer", ["validation.every=0"], "needs a Dreamer learner with validation.every > 0"),
+        ("mad-dreamer", ["env.curriculum.best_headroom=1.5"], r"curriculum.best_headroom"),
+    ],
+)
+def test_a_gate_without_validation_flights_is_refused(algo, overrides, message):
+    from mad.algos.registry import ALGORITHMS
+
+    gate = ["env.curriculum.enabled=true", "env.curriculum.best_headroom=0.1", *overrides]
+    with pytest.raises(ConfigError, match=message):
+        load_config(ALGORITHMS[algo].config, f"{algo}/tiny", gate)
