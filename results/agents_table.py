@@ -239,6 +239,12 @@ ROWS = [  # folder, note shown beside it (the README's order)
         "the bonus with the std floor 0.1 (`agent.min_std=0.1`), seed 0; `best.pt` (325 k); latent mode; sampled",
     ),
     ("mad-dreamer-cpu-arrival30-minstd10-s2", "the same, seed 2; `best.pt` (450 k); latent mode; sampled"),
+    (
+        "mad-dreamer-cpu-arrival30-proximity-s0",
+        "the bonus with the clearance penalty (`env.reward.proximity=1`), seed 0; `best.pt` (225 k); latent mode; "
+        "sampled",
+    ),
+    ("mad-dreamer-cpu-arrival30-proximity-s1", "the same, seed 1; `best.pt` (400 k); latent mode; sampled"),
 ]
 OUTCOMES = ("success_rate", "collision_rate", "out_of_arena_rate", "time_out_rate")
 
