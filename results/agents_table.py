@@ -245,6 +245,12 @@ ROWS = [  # folder, note shown beside it (the README's order)
         "sampled",
     ),
     ("mad-dreamer-cpu-arrival30-proximity-s1", "the same, seed 1; `best.pt` (400 k); latent mode; sampled"),
+    (
+        "mad-dreamer-cpu-arrival30-gate10-s0",
+        "the bonus with the curriculum gated on validation (`env.curriculum.best_headroom=0.1`), to 700 k env steps, "
+        "seed 0; `best.pt` (625 k); latent mode; sampled",
+    ),
+    ("mad-dreamer-cpu-arrival30-gate10-s1", "the same, seed 1; `best.pt` (700 k); latent mode; sampled"),
 ]
 OUTCOMES = ("success_rate", "collision_rate", "out_of_arena_rate", "time_out_rate")
 
