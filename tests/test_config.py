@@ -1,10 +1,13 @@
-"""The config checks every dataclass config shares (mad/config.py)."""
+"""The config checks every dataclass config shares (mad/config.py), and what the ``paper`` presets keep."""
 
 from __future__ import annotations
 
 import pytest
 
-from mad.config import ConfigError, check_bool
+from mad.algos.registry import ALGORITHMS
+from mad.config import ConfigError, check_bool, load_config
+from mad.envs.curriculum import CurriculumConfig
+from mad.envs.navigation import RewardConfig
 
 
 @pytest.mark.parametrize("value", [True, False])
@@ -27,3 +30,13 @@ def test_check_bool_refuses_look_alikes_and_names_the_field(value):
         check_bool("grid.flag", value)
     with pytest.raises(ConfigError, match=r"^grid\.flag must be true, false or null, got "):
         check_bool("grid.flag", value, optional=True)
+
+
+@pytest.mark.parametrize("algo", ["mad-dreamer", "dreamer", "ppo", "shac", "mad-ppo", "mad-shac"])
+def test_paper_presets_keep_the_papers_reward_and_no_curriculum(algo):
+    """The departures the ``cpu`` presets adopt (exit, progress, arrival and proximity terms, the curriculum and its
+    validation gate) are options: every ``paper`` preset trains on eq. (3)'s weights alone, on the configured task."""
+    cfg = load_config(ALGORITHMS[algo].config, f"{algo}/paper", [])
+    assert cfg.env.reward == RewardConfig(), cfg.env.reward
+    assert RewardConfig().exit == RewardConfig().progress == RewardConfig().arrival == RewardConfig().proximity == 0
+    assert cfg.env.curriculum == CurriculumConfig() and not cfg.env.curriculum.enabled
