@@ -251,6 +251,12 @@ ROWS = [  # folder, note shown beside it (the README's order)
         "seed 0; `best.pt` (625 k); latent mode; sampled",
     ),
     ("mad-dreamer-cpu-arrival30-gate10-s1", "the same, seed 1; `best.pt` (700 k); latent mode; sampled"),
+    (
+        "mad-dreamer-cpu-arrival30-survival15-s0",
+        "the bonus with half the survival bonus (`env.reward.survival=0.15`), seed 0; `best.pt` (400 k); latent "
+        "mode; sampled",
+    ),
+    ("mad-dreamer-cpu-arrival30-survival15-s1", "the same, seed 1; `best.pt` (275 k); latent mode; sampled"),
 ]
 OUTCOMES = ("success_rate", "collision_rate", "out_of_arena_rate", "time_out_rate")
 
