@@ -27,7 +27,7 @@ from mad.algos.run import (
     run_logger,
     save_run_checkpoint,
 )
-from mad.config import ConfigError, check_range, to_dict
+from mad.config import check_range, to_dict
 from mad.envs.navigation import NavigationConfig, NavigationEnv
 from mad.utils.checkpoint import load_checkpoint, rng_state, set_rng_state
 from mad.utils.distributed import broadcast_modules, init_world
@@ -49,11 +49,7 @@ class OnPolicyTrainConfig:
         check_range("checkpoint_minutes", self.checkpoint_minutes, 0.0, 1e6)
         check_range("time_limit_minutes", self.time_limit_minutes, 0.0, 1e6)
         check_range("log_every", self.log_every, 1, 1e9)
-        if self.env.curriculum.gated:
-            raise ConfigError(
-                "env.curriculum.best_headroom gates the curriculum on validation flights, which only the Dreamer "
-                "learners fly; set it to null"
-            )
+        self.env.curriculum.check_gate(validates=False)
 
 
 def check_finite(metrics: dict[str, Tensor], updates: int, run_dir: Path) -> None:

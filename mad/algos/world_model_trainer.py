@@ -97,11 +97,7 @@ class WorldModelTrainConfig:
         check_range("checkpoint_minutes", self.checkpoint_minutes, 0.0, 1e6)
         check_range("time_limit_minutes", self.time_limit_minutes, 0.0, 1e6)
         check_range("log_every", self.log_every, 1, 1e9)
-        if self.env.curriculum.gated and not self.validates:
-            raise ConfigError(
-                "env.curriculum.best_headroom gates the curriculum on validation flights: it needs a Dreamer learner "
-                "with validation.every > 0 (or set it to null)"
-            )
+        self.env.curriculum.check_gate(self.validates)
         if self.model.target == "grids" and not self.env.grid_maps:
             raise ConfigError("model.target=grids needs env.grid_maps=true (the maps are the reconstruction target)")
         if self.replay.capacity // self.env.n_envs < self.sequence_length:

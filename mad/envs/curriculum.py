@@ -55,6 +55,14 @@ class CurriculumConfig:
         """Whether validation flights gate the difficulty (``best_headroom``)."""
         return self.enabled and self.best_headroom is not None
 
+    def check_gate(self, validates: bool) -> None:
+        """Refuse a gate for a learner that flies no validation flights (``validates`` false)."""
+        if self.gated and not validates:
+            raise ConfigError(
+                "env.curriculum.best_headroom gates the curriculum on validation flights, which only the Dreamer "
+                "learners fly: it needs a Dreamer learner with validation.every > 0 (or set it to null)"
+            )
+
 
 class Curriculum:
     """The difficulty of an env's next episodes (1 when disabled) and the success counts of the current window,
