@@ -3,6 +3,8 @@
 Entry convention (see :mod:`mad.algos.replay`): an observation with the normalised action that led to it, the
 reward of that transition, ``continuation = not terminated`` and ``is_first``. An episode that ends contributes
 its final observation; the next episode's first observation follows as its own entry (``is_first``, zero action).
+With a teacher (:mod:`mad.algos.imitation`) an entry also holds the teacher's action in the state where ``action``
+was taken (``expert_action``, normalised like it; NaN at episode starts and where the teacher gave none).
 """
 
 from __future__ import annotations
@@ -12,7 +14,7 @@ from collections.abc import Callable
 import torch
 from torch import Tensor
 
-from mad.algos.replay import Replay
+from mad.algos.replay import EXPERT_KEY, Replay
 from mad.algos.run import EpisodeStats
 from mad.envs.navigation import NavigationEnv
 from mad.sim.fusion import REFERENCE_MAPS
@@ -44,6 +46,7 @@ class ReplayWriter:
 
     def __init__(self, env: NavigationEnv, replay: Replay):
         self.env, self.replay = env, replay
+        self.labelled = EXPERT_KEY in replay.data  # (the replay stores a teacher's actions)
         self.is_first = torch.ones(env.n_envs, dtype=torch.bool, device=env.device)
 
     def start(self, obs: dict[str, Tensor]) -> None:
@@ -60,14 +63,28 @@ class ReplayWriter:
                 "reward": torch.zeros(n, device=device),
                 "continuation": torch.ones(n, dtype=torch.bool, device=device),
                 "is_first": torch.ones(n, dtype=torch.bool, device=device),
+                **({EXPERT_KEY: torch.full((n, 3), float("nan"), device=device)} if self.labelled else {}),
             },
             where=where,
         )
 
     @torch.no_grad()
-    def record(self, action: Tensor, obs: dict[str, Tensor], reward: Tensor, terminated: Tensor, info: dict) -> None:
-        """One ``env.step(action)`` (m/s^2) that returned ``obs, reward, terminated, _, info``."""
+    def record(
+        self,
+        action: Tensor,
+        obs: dict[str, Tensor],
+        reward: Tensor,
+        terminated: Tensor,
+        info: dict,
+        expert_action: Tensor | None = None,
+    ) -> None:
+        """One ``env.step(action)`` (m/s^2) that returned ``obs, reward, terminated, _, info``; ``expert_action``
+        (m/s^2, NaN rows for none): the teacher's action in the state where ``action`` was taken, if the replay
+        stores one."""
         env, n = self.env, self.env.n_envs
+        if self.labelled != (expert_action is not None):
+            raise ValueError(f"the replay {'stores' if self.labelled else 'has no field for'} the teacher's actions")
+        labels = {EXPERT_KEY: normalise_action(env, expert_action)} if self.labelled else {}
         self.replay.add(
             {
                 **_entry_observation(info["final_observation"]),
@@ -75,6 +92,7 @@ class ReplayWriter:
                 "reward": reward.detach(),
                 "continuation": ~terminated,
                 "is_first": torch.zeros(n, dtype=torch.bool, device=env.device),
+                **labels,
             }
         )
         if "episode" in info:
@@ -92,11 +110,19 @@ class Collector:
     """Runs ``policy`` (obs -> action in m/s^2) in ``env`` and appends every transition to ``replay``.
 
     The policy sees the env's observation plus ``is_first`` [n_envs] bool (true where the observation starts an
-    episode), so recurrent policies know where to reset their state. Finished episodes' records (success,
-    collision, return, speeds) and the reward terms accumulate until read with :meth:`pop_stats`."""
+    episode), so recurrent policies know where to reset their state. A ``teacher`` (same form; NaN rows where it
+    gives no action) is asked in the same states and its actions are stored as labels (the replay must have the
+    field: ``Replay(..., expert_actions=True)``). Finished episodes' records (success, collision, return, speeds)
+    and the reward terms accumulate until read with :meth:`pop_stats`."""
 
-    def __init__(self, env: NavigationEnv, replay: Replay, policy: Callable[[dict[str, Tensor]], Tensor]):
-        self.env, self.policy = env, policy
+    def __init__(
+        self,
+        env: NavigationEnv,
+        replay: Replay,
+        policy: Callable[[dict[str, Tensor]], Tensor],
+        teacher: Callable[[dict[str, Tensor]], Tensor] | None = None,
+    ):
+        self.env, self.policy, self.teacher = env, policy, teacher
         self.writer = ReplayWriter(env, replay)
         self.obs = env.reset()
         self.writer.start(self.obs)
@@ -105,20 +131,22 @@ class Collector:
     @torch.no_grad()
     def step(self) -> None:
         """One vector step of the env (``n_envs`` env steps)."""
-        action = self.policy({**self.obs, "is_first": self.writer.is_first})
+        seen = {**self.obs, "is_first": self.writer.is_first}
+        action = self.policy(seen)
+        expert_action = self.teacher(seen) if self.teacher is not None else None
         obs, reward, terminated, _truncated, info = self.env.step(action)
-        self.writer.record(action, obs, reward, terminated, info)
+        self.writer.record(action, obs, reward, terminated, info, expert_action)
         self._episodes.add(info)
         self.obs = obs
 
     def state_dict(self) -> dict:
         """The episode starts, the statistics so far and the policy's own state (if it keeps one): with the env's
         and the replay's state, what a resumed run collects from (:meth:`load_state_dict`)."""
-        policy = getattr(self.policy, "state_dict", None)
         return {
             "is_first": self.writer.is_first.clone(),
             "stats": self._episodes.state_dict(),
-            "policy": policy() if policy is not None else None,
+            "policy": _state(self.policy),
+            "teacher": _state(self.teacher),
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -128,7 +156,15 @@ class Collector:
         self._episodes.load_state_dict(state["stats"])
         if state["policy"] is not None:
             self.policy.load_state_dict(state["policy"])
+        if state.get("teacher") is not None:  # (runs from before teachers have none)
+            self.teacher.load_state_dict(state["teacher"])
 
     def pop_stats(self) -> dict[str, float]:
         """Means over the steps and the episodes finished since the last call (see :meth:`EpisodeStats.pop`)."""
         return self._episodes.pop()
+
+
+def _state(policy) -> dict | None:
+    """A policy's own state, if it keeps one."""
+    state_dict = getattr(policy, "state_dict", None)
+    return state_dict() if state_dict is not None else None

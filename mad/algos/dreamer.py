@@ -15,6 +15,9 @@ entries of distinct replay windows, rolls the prior ``horizon`` steps with actio
   detached), and with ``reinforce_mix`` rho the objective mixes in REINFORCE: ``(1 - rho) R_t / S + rho log pi(a_t)
   sg((R_t - v_t) / S)`` (DreamerV2's "both"). The world model's parameters get no gradient either way.
 
+With a :class:`Guidance` (:mod:`mad.algos.imitation`) the actor's loss adds ``w ||mu(s) - a*||^2`` on states of
+the replay and a teacher's actions ``a*`` there.
+
 Indexing: ``s_0`` is the start state, ``a_t ~ pi(s_t)``, ``s_{t+1} = prior(s_t, a_t)``; the reward and
 continuation heads read ``s_{t+1}`` (the world model predicts each entry's reward of the transition into it).
 """
@@ -108,6 +111,16 @@ class ActorCriticConfig:
             )
         check_choice("agent.starts_from", self.starts_from, START_SOURCES)
         check_choice("agent.precision", self.precision, PRECISIONS)
+
+
+@dataclass
+class Guidance:
+    """Imitation targets of one actor update: features [N, F] and a teacher's normalised actions there [N, A],
+    with the weight of the squared distance of the actor's mean action to them."""
+
+    feature: Tensor
+    action: Tensor
+    weight: float
 
 
 def lambda_returns(reward: Tensor, continuation: Tensor, value: Tensor, gamma: float, lam: float) -> Tensor:
@@ -272,18 +285,40 @@ class ActorCritic(nn.Module):
         """The autocast region of ``agent.precision`` on ``like``'s device (:mod:`mad.models.precision`)."""
         return autocast(self.cfg.precision, like.device.type)
 
-    def update(self, model: WorldModel, start: State) -> dict[str, Tensor]:
-        """One actor and one critic step on rollouts imagined from ``start`` [B]; the world model is not trained
-        (its parameters get no gradient from here)."""
+    def update(self, model: WorldModel, start: State, guide: Guidance | None = None) -> dict[str, Tensor]:
+        """One actor and one critic step on rollouts imagined from ``start`` [B] (the actor also imitating
+        ``guide``); the world model is not trained (its parameters get no gradient from here)."""
         if self.cfg.actor_gradient == "dynamics":
-            return self._dynamics_update(model, start.detach())
+            return self._dynamics_update(model, start.detach(), guide)
         with torch.no_grad():
             states, actions = self.imagine(model, start.detach())
             feature = states.feature  # [B, H + 1, F]
             heads = model.decode(feature[:, 1:], ("reward", "continuation"))
-        return self.learn(feature, actions, heads["reward"], heads["continuation"])
+        return self.learn(feature, actions, heads["reward"], heads["continuation"], guide)
 
-    def _dynamics_update(self, model: WorldModel, start: State) -> dict[str, Tensor]:
+    def imitation_loss(self, guide: Guidance) -> Tensor:
+        """Mean squared distance [] of the actor's mean action on ``guide.feature`` to ``guide.action``."""
+        with self._autocast(guide.feature):
+            mean = self.actor.mean_action(guide.feature)
+        return (mean - guide.action).square().sum(-1).mean()
+
+    def imitate(self, guide: Guidance) -> dict[str, Tensor]:
+        """One actor step on ``guide.weight`` x :meth:`imitation_loss` alone (a behaviour-cloning step)."""
+        loss = self.imitation_loss(guide)
+        _check_finite("agent/imitation_loss", loss)
+        self.actor_optimizer.zero_grad(set_to_none=True)
+        (guide.weight * loss).backward()
+        norm = self._actor_step()
+        return {"agent/imitation_loss": loss.detach(), "agent/actor_grad_norm": norm.detach()}
+
+    def _guided(self, actor_loss: Tensor, guide: Guidance | None) -> tuple[Tensor, dict[str, Tensor]]:
+        """``actor_loss`` plus the weighted imitation loss of ``guide`` (if any), and that loss as a metric."""
+        if guide is None:
+            return actor_loss, {}
+        imitation = self.imitation_loss(guide)
+        return actor_loss + guide.weight * imitation, {"agent/imitation_loss": imitation.detach()}
+
+    def _dynamics_update(self, model: WorldModel, start: State, guide: Guidance | None) -> dict[str, Tensor]:
         """The ``actor_gradient="dynamics"`` step: the lambda-returns of a differentiable imagined rollout
         (through the continuation head too with ``continuation_gradient``; the loss weights stay detached)
         backpropagated to the actor alone (``torch.autograd.grad`` over its parameters: the world model and the
@@ -306,7 +341,7 @@ class ActorCritic(nn.Module):
         if cfg.reinforce_mix:
             reinforce = _reinforce_objective(policy, actions, returns, value, scale)
             objective = (1.0 - cfg.reinforce_mix) * objective + cfg.reinforce_mix * reinforce
-        actor_loss = -(weight * (objective + cfg.entropy * entropy)).mean()
+        actor_loss, imitated = self._guided(-(weight * (objective + cfg.entropy * entropy)).mean(), guide)
         _check_finite("agent/actor_loss", actor_loss)
         parameters = list(self.actor.parameters())
         gradients = torch.autograd.grad(actor_loss, parameters)
@@ -316,12 +351,19 @@ class ActorCritic(nn.Module):
         feature, returns, value = feature.detach(), returns.detach(), value.detach()
         metrics = self._critic_step(feature, returns, weight)
         metrics.update(self._metrics(actor_loss, entropy, returns, heads["reward"], scale, value, actor_norm))
-        return metrics
+        return {**metrics, **imitated}
 
-    def learn(self, feature: Tensor, actions: Tensor, reward: Tensor, continuation: Tensor) -> dict[str, Tensor]:
+    def learn(
+        self,
+        feature: Tensor,
+        actions: Tensor,
+        reward: Tensor,
+        continuation: Tensor,
+        guide: Guidance | None = None,
+    ) -> dict[str, Tensor]:
         """One actor and one critic step on trajectories from anywhere (imagined, or a simulator's in the tests):
         ``feature`` [B, H + 1, F] of the states s_0..s_H, ``actions`` [B, H] sampled from the actor in s_0..s_{H-1},
-        ``reward`` / ``continuation`` [B, H] of the transitions into s_1..s_H."""
+        ``reward`` / ``continuation`` [B, H] of the transitions into s_1..s_H; the actor also imitates ``guide``."""
         cfg = self.cfg
         with torch.no_grad():
             value = self.critic.value(feature)
@@ -332,14 +374,14 @@ class ActorCritic(nn.Module):
         policy = self.actor(feature[:, :-1])
         entropy = policy.entropy()
         objective = _reinforce_objective(policy, actions, returns, value, scale)
-        actor_loss = -(weight * (objective + cfg.entropy * entropy)).mean()
+        actor_loss, imitated = self._guided(-(weight * (objective + cfg.entropy * entropy)).mean(), guide)
         _check_finite("agent/actor_loss", actor_loss)
         self.actor_optimizer.zero_grad(set_to_none=True)
         actor_loss.backward()
         actor_norm = self._actor_step()
         metrics = self._critic_step(feature, returns, weight)
         metrics.update(self._metrics(actor_loss, entropy, returns, reward, scale, value, actor_norm))
-        return metrics
+        return {**metrics, **imitated}
 
     def _actor_step(self) -> Tensor:
         """Average (over ranks) and clip the actor's gradients, step its optimiser; the norm before clipping."""

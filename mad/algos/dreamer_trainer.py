@@ -3,7 +3,9 @@
 The world-model loop of :class:`~mad.algos.world_model_trainer.WorldModelTrainer` (collect, replay ratio,
 held-out reconstruction scores, atomic checkpoints, resume) with the actor as the behaviour policy and, after
 every world-model update past the first ``pretrain_updates``, one actor-critic update on rollouts imagined from
-``agent.starts`` distinct replay windows of ``agent.context`` entries (:mod:`mad.algos.dreamer`).
+``agent.starts`` distinct replay windows of ``agent.context`` entries (:mod:`mad.algos.dreamer`). With
+``imitation.weight > 0`` the privileged planner labels the collected states and the actor also imitates it
+(:mod:`mad.algos.imitation`), alone during the pretraining updates.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ from torch import Tensor
 
 from mad.algos.collect import hover_action, normalise_action
 from mad.algos.dreamer import ActorCritic, ActorCriticConfig
+from mad.algos.imitation import ImitationConfig, PlannerLabels, guidance
 from mad.algos.latent_policy import LatentPolicy
 from mad.algos.validation import ValidationConfig, Validator
 from mad.algos.world_model_trainer import WorldModelTrainConfig, WorldModelTrainer
@@ -44,6 +47,7 @@ class DreamerTrainConfig(WorldModelTrainConfig):
     prefill_behaviour: str = "actor"  # collects the first ``prefill`` env steps ("random": DreamerV3's uniform fill)
     pretrain_updates: int = 0  # world-model-only updates at the end of the prefill, before the actor-critic learns
     validation: ValidationConfig = field(default_factory=ValidationConfig)  # flights that select best.pt
+    imitation: ImitationConfig = field(default_factory=ImitationConfig)  # guidance by the privileged planner
 
     BEHAVIOURS: ClassVar[tuple[str, ...]] = ("actor", *POLICIES)
 
@@ -136,6 +140,9 @@ class DreamerTrainer(WorldModelTrainer):
             counts[name] = sum(p.numel() for p in getattr(self.agent, name).parameters())
         return counts
 
+    def teacher(self) -> Policy | None:
+        return PlannerLabels(self.env, self.cfg.imitation) if self.cfg.imitation.enabled else None
+
     def behaviour_policy(self, seed: int) -> Policy:
         cfg = self.cfg
         if cfg.behaviour != "actor":
@@ -182,10 +189,16 @@ class DreamerTrainer(WorldModelTrainer):
 
     def update(self) -> dict[str, Tensor]:
         metrics, posterior, batch = self.model_update()
-        if self.updates <= self.cfg.pretrain_updates:
+        imitation = self.cfg.imitation
+        guide = guidance(posterior, batch, imitation.weight) if imitation.enabled else None
+        pretraining = self.updates <= self.cfg.pretrain_updates
+        if pretraining and guide is None:
             return metrics
         try:
-            metrics.update(self.agent.update(self.model, self.imagination_starts(posterior, batch)))
+            if pretraining:
+                metrics.update(self.agent.imitate(guide))
+            else:
+                metrics.update(self.agent.update(self.model, self.imagination_starts(posterior, batch), guide))
         except FloatingPointError as error:
             raise FloatingPointError(
                 f"{error} at update {self.updates}; stopped, the last checkpoint in {str(self.run_dir)!r} is intact"

@@ -4,7 +4,8 @@ An entry is one observation with what led to it (Dreamer convention): ``depth`` 
 [9], ``action`` (the previous action, normalised; zero at an episode start), ``reward`` (of the transition into
 this observation), ``continuation`` (0 after a termination), ``is_first`` and the bit-packed ``occupancy`` /
 ``visibility`` maps (:func:`mad.sim.gridmap.pack`, 500 bytes each; evaluation sets may add more maps, e.g. the
-references of :mod:`mad.sim.fusion`). When an episode ends the final observation is
+references of :mod:`mad.sim.fusion`; runs guided by a teacher add its normalised ``expert_action``, see
+:mod:`mad.algos.imitation`). When an episode ends the final observation is
 stored, then the first observation of the next one (``is_first``), so both sides of every boundary are kept.
 
 :meth:`Replay.sample` draws ``batch`` windows of ``length`` consecutive entries of one env, uniformly over all
@@ -30,6 +31,8 @@ from torch import Tensor
 from mad.config import check_range
 from mad.sim.gridmap import pack, unpack
 
+EXPERT_KEY = "expert_action"  # a teacher's action in the state where "action" was taken (mad.algos.imitation)
+
 
 @dataclass
 class ReplayConfig:
@@ -52,6 +55,7 @@ class Replay:
         n_voxels: int,
         device: torch.device | str = "cpu",
         extra_maps: tuple[str, ...] = (),
+        expert_actions: bool = False,
     ):
         self.n_envs, self.n_voxels = n_envs, n_voxels
         self.map_keys = ("occupancy", "visibility", *extra_maps)  # bool [V] maps, stored bit-packed
@@ -71,6 +75,8 @@ class Replay:
             "is_first": torch.zeros(n, L, dtype=torch.bool, **kw),
             **{key: torch.zeros(n, L, packed, dtype=torch.uint8, **kw) for key in self.map_keys},
         }
+        if expert_actions:
+            self.data[EXPERT_KEY] = torch.zeros(n, L, actions, **kw)
         self.position = torch.zeros(n, dtype=torch.long, **kw)  # next write slot per env
         self.count = torch.zeros(n, dtype=torch.long, **kw)  # entries written per env (not capped)
 

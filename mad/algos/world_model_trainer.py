@@ -126,11 +126,14 @@ def env_spaces(cfg: NavigationConfig) -> Spaces:
     )
 
 
-def build_replay(capacity: int, env: NavigationEnv, spaces: Spaces) -> Replay:
-    """A replay for ``env``'s entries (with its reference maps, when it makes them)."""
+def build_replay(capacity: int, env: NavigationEnv, spaces: Spaces, expert_actions: bool = False) -> Replay:
+    """A replay for ``env``'s entries (with its reference maps, when it makes them, and a teacher's actions if
+    ``expert_actions``)."""
     image = (spaces.height, spaces.width)
     extra = REFERENCE_MAPS if env.cfg.reference_maps else ()
-    return Replay(capacity, env.n_envs, image, spaces.sensory, spaces.actions, spaces.n_voxels, env.device, extra)
+    return Replay(
+        capacity, env.n_envs, image, spaces.sensory, spaces.actions, spaces.n_voxels, env.device, extra, expert_actions
+    )
 
 
 def evaluation_set(cfg: WorldModelTrainConfig) -> dict[str, torch.Tensor]:
@@ -246,7 +249,8 @@ class WorldModelTrainer:
         self.build_agent()
         broadcast_modules(*self.modules().values())
         world.diverge_rng(cfg.seed)  # (the ranks sample their own noise)
-        self.replay = build_replay(cfg.replay.capacity // world.size, self.env, self.spaces)
+        teacher = self.teacher()
+        self.replay = build_replay(cfg.replay.capacity // world.size, self.env, self.spaces, teacher is not None)
         self.generator = torch.Generator().manual_seed(world.seed(cfg.seed + 7))
         self.env_steps = 0  # all ranks'
         self.updates = 0
@@ -259,7 +263,7 @@ class WorldModelTrainer:
             self.env_steps, self.updates = int(payload["env_steps"]), int(payload["updates"])
             if "env_state" not in payload:  # saved without the acting state: fresh episodes, so fresh policy noise too
                 policy_seed += self.updates
-        self.collector = Collector(self.env, self.replay, self.behaviour_policy(world.seed(policy_seed)))
+        self.collector = Collector(self.env, self.replay, self.behaviour_policy(world.seed(policy_seed)), teacher)
         self.eval_batch = evaluation_set(cfg) if world.main else None
         if payload is not None:  # (last: the RNG streams continue from the checkpoint)
             self._load(payload, checkpoint_path)
@@ -282,6 +286,10 @@ class WorldModelTrainer:
     def behaviour_policy(self, seed: int) -> Policy:
         """The policy that collects the training data (a scripted one here; agents override this)."""
         return make_policy(self.cfg.behaviour, self.env, seed=seed)
+
+    def teacher(self) -> Policy | None:
+        """A policy asked for its action in every collected state, stored as labels (agents that imitate)."""
+        return None
 
     # ------------------------------------------------------------------------------------------ checkpoints
     def local_state(self) -> dict:
@@ -398,7 +406,8 @@ class WorldModelTrainer:
                         self.pending.append(self.update())
                         if self.updates % cfg.log_every == 0:
                             pending = self.pending
-                            record = {k: torch.stack([m[k] for m in pending]).mean() for k in pending[0]}
+                            keys = dict.fromkeys(k for m in pending for k in m)  # (pretraining logs fewer)
+                            record = {k: torch.stack([m[k] for m in pending if k in m]).mean() for k in keys}
                             record.update(self.collector.pop_stats())
                             record.update(clock.throughput(self.env_steps, self.updates))
                             record["lr_factor"] = lr_factor

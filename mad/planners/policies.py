@@ -95,6 +95,20 @@ class PrivilegedPolicy(_PlannerPolicy):
         blocked = self.env.scene.sdf(target[:, None])[:, 0] <= 0.0  # inside an obstacle or below the ground
         self.unreachable[ids] = (blocked | self._outside_geofence(target))[ids]
 
+    def state_dict(self) -> dict:
+        """The per-env planning state (last command, status, refused goals): what a resumed run plans on from."""
+        planner = self.planner
+        return {
+            "started": self.started, "previous": planner.previous.clone(), "status": planner.status.clone(),
+            "unreachable": self.unreachable.clone(),
+        }  # fmt: skip
+
+    def load_state_dict(self, state: dict) -> None:
+        self.started = bool(state["started"])
+        self.planner.previous.copy_(state["previous"])
+        self.planner.status.copy_(state["status"])
+        self.unreachable.copy_(state["unreachable"])
+
     def _clearance(self, samples: Tensor, lookahead: Tensor) -> Tensor:
         n, c, s, _ = samples.shape
         scene = self.env.scene
