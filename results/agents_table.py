@@ -200,6 +200,10 @@ ROWS = [  # folder, note shown beside it (the README's order)
         "the same, seed 2 (trains as `replay1m-s2`); `best.pt` (250 k; the twin's 400 k); latent mode; sampled",
     ),
     (
+        "mad-dreamer-cpu-valboth-s1",
+        "the same, seed 1 (trains as `replay1m-s1`); `best.pt` (275 k; the twin's 325 k); latent mode; sampled",
+    ),
+    (
         "mad-dreamer-cpu-collision20-s0",
         "the default with four times the collision penalty (`env.reward.collision=20`), to 400 k env steps; `best.pt` "
         "(325 k); latent mode; sampled",

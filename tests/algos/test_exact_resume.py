@@ -4,7 +4,7 @@ Every learner (and ``mad train-wm``) is trained for N env steps straight, and ag
 collected about N/2, then resumed from the checkpoint the stop wrote. The oracle is the uninterrupted run: the same
 parameters, optimiser moments, counters, replay, validation rank and logged metrics (all but the wall-clock
 figures). What has to survive the stop: the envs' running episodes, counters, visibility history and episodes
-drawn ahead, the behaviour policy's state (posterior, previous action, scripted noise), the RNG streams, the
+drawn ahead, the behaviour policy's state (posterior, previous action, scripted noise) and the teacher's, the RNG streams, the
 updates not yet logged, the episode statistics and the evaluation schedule; and, where the run was killed
 between writing its replay and its checkpoint (emulated: the replay on disk a few entries ahead), the replay as
 the checkpoint saw it.
@@ -31,6 +31,7 @@ VALIDATION = ["validation.every=160", "validation.episodes=2"]
 OVERRIDES = {  # learner: a run of a few updates that crosses evaluations, validations and episode ends
     "world-model": [*SHORT_WM, "behaviour=explore"],
     "mad-dreamer": [*SHORT_WM, "prefill_behaviour=wander", *VALIDATION],
+    "mad-dreamer+imitation": [*SHORT_WM, "prefill_behaviour=wander", "imitation.weight=1", "imitation.every=3"],
     "dreamer": ["env_steps=480", "prefill=120", "eval_every=1000", "replay_ratio=8"],
     "ppo": ["env_steps=512"],
     "shac": ["env_steps=384"],
@@ -43,7 +44,7 @@ def _config_and_trainer(learner: str):
     overrides = [*OVERRIDES[learner], "env.episode_time=2"]  # (episodes end within each half)
     if learner == "world-model":
         return load_config(WorldModelTrainConfig, "wm/tiny", overrides), WorldModelTrainer
-    spec = ALGORITHMS[learner]
+    spec = ALGORITHMS[learner.split("+")[0]]  # ("+": a variant of the learner)
     return load_config(spec.config, f"{spec.presets}/tiny", overrides), spec.trainer
 
 
@@ -124,7 +125,8 @@ def test_a_killed_and_resumed_run_trains_as_the_uninterrupted_one(tmp_path, lear
     assert not different, f"{len(different)} tensors differ after the resume, e.g. {different[:3]}"
     if hasattr(straight, "replay"):
         saved, restored = straight.replay.state_dict(), resumed.replay.state_dict()
-        assert all(torch.equal(saved[k], restored[k]) for k in saved)
+        for key in saved:  # (bit for bit; a teacher's labels hold NaN where none was asked for)
+            torch.testing.assert_close(restored[key], saved[key], rtol=0, atol=0, equal_nan=True)
     if hasattr(straight, "validator"):
         assert resumed.validator.state_dict() == straight.validator.state_dict()
     assert _records(tmp_path / "split") == _records(tmp_path / "straight")
