@@ -4,10 +4,10 @@ Every learner (and ``mad train-wm``) is trained for N env steps straight, and ag
 collected about N/2, then resumed from the checkpoint the stop wrote. The oracle is the uninterrupted run: the same
 parameters, optimiser moments, counters, replay, validation rank and logged metrics (all but the wall-clock
 figures). What has to survive the stop: the envs' running episodes, counters, visibility history and episodes
-drawn ahead, the behaviour policy's state (posterior, previous action, scripted noise) and the teacher's, the RNG streams, the
-updates not yet logged, the episode statistics and the evaluation schedule; and, where the run was killed
-between writing its replay and its checkpoint (emulated: the replay on disk a few entries ahead), the replay as
-the checkpoint saw it.
+drawn ahead, the behaviour policy's state (posterior, previous action, scripted noise) and a teacher's, the RNG
+streams, the updates not yet logged, the episode statistics and the evaluation schedule; and, where the run was
+killed between writing its replay and its checkpoint (emulated: the replay on disk a few entries ahead), the replay
+as the checkpoint saw it.
 """
 
 from __future__ import annotations
