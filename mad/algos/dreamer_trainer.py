@@ -141,7 +141,8 @@ class DreamerTrainer(WorldModelTrainer):
         return counts
 
     def teacher(self) -> Policy | None:
-        return PlannerLabels(self.env, self.cfg.imitation) if self.cfg.imitation.enabled else None
+        imitation = self.cfg.imitation
+        return PlannerLabels(self.env, imitation, lambda: self.env_steps) if imitation.enabled else None
 
     def behaviour_policy(self, seed: int) -> Policy:
         cfg = self.cfg
@@ -190,7 +191,7 @@ class DreamerTrainer(WorldModelTrainer):
     def update(self) -> dict[str, Tensor]:
         metrics, posterior, batch = self.model_update()
         imitation = self.cfg.imitation
-        guide = guidance(posterior, batch, imitation.weight) if imitation.enabled else None
+        guide = guidance(posterior, batch, imitation.weight) if imitation.active(self.env_steps) else None
         pretraining = self.updates <= self.cfg.pretrain_updates
         if pretraining and guide is None:
             return metrics

@@ -5,7 +5,8 @@ what it would do in each state the agent visits, every ``imitation.every`` vecto
 label beside the action actually taken (``expert_action``, normalised; NaN where no label was asked for and at
 episode starts). Every actor update then adds ``imitation.weight`` x the squared distance between the actor's
 mean action on the batch's posteriors and those labels to its imagination objective, and the world-model-only
-pretraining updates train the actor on it alone (a behaviour-cloning warm start). The labels come from the states
+pretraining updates train the actor on it alone (a behaviour-cloning warm start); with ``imitation.until`` both
+stop after that many env steps and imagination alone trains the actor on. The labels come from the states
 the agent itself reaches, so the actor learns what to do where its own mistakes take it (DAgger, Ross et al.
 2011), not only along the planner's flights. The deployed actor still reads only the world model's features.
 
@@ -16,6 +17,7 @@ and the planner's label for that same state, so the label of entry ``t`` belongs
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import torch
@@ -34,24 +36,30 @@ from mad.planners.primitives import PlannerConfig
 class ImitationConfig:
     weight: float = 0.0  # of the imitation loss in the actor's objective; 0: off (the paper)
     every: int = 1  # vector steps between the planner's labels (it costs ~3x an env step of the cluttered scene)
+    until: int = 0  # env steps after which the actor no longer imitates (nor the planner labels); 0: never stops
     planner: PlannerConfig = field(default_factory=PlannerConfig)  # the labelling planner's settings
 
     def __post_init__(self) -> None:
         check_range("imitation.weight", self.weight, 0.0, 1e6)
         check_range("imitation.every", self.every, 1, 1e6)
+        check_range("imitation.until", self.until, 0, 1e12)
 
     @property
     def enabled(self) -> bool:
         return self.weight > 0
 
+    def active(self, env_steps: int) -> bool:
+        """Whether the actor imitates after ``env_steps`` collected (a warm start stops at ``until``)."""
+        return self.enabled and (self.until == 0 or env_steps < self.until)
+
 
 class PlannerLabels:
     """``obs -> label [n_envs, A]``: the privileged planner's action (m/s^2, local frame) in the env's current
-    state every ``every`` calls, NaN otherwise. The planner sees every episode start, also those between its
-    calls."""
+    state every ``every`` calls while ``cfg.active(env_steps())``, NaN otherwise. The planner sees every episode
+    start, also those between its calls."""
 
-    def __init__(self, env: NavigationEnv, cfg: ImitationConfig):
-        self.env, self.every = env, cfg.every
+    def __init__(self, env: NavigationEnv, cfg: ImitationConfig, env_steps: Callable[[], int] = lambda: 0):
+        self.env, self.cfg, self.every, self.env_steps = env, cfg, cfg.every, env_steps
         self.planner = PrivilegedPolicy(env, cfg.planner)
         self.calls = 0
         self.pending_first = torch.zeros(env.n_envs, dtype=torch.bool, device=env.device)
@@ -59,7 +67,7 @@ class PlannerLabels:
     @torch.no_grad()
     def __call__(self, obs: dict[str, Tensor]) -> Tensor:
         self.pending_first |= obs["is_first"]
-        due = self.calls % self.every == 0
+        due = self.calls % self.every == 0 and self.cfg.active(self.env_steps())
         self.calls += 1
         if not due:
             return torch.full((self.env.n_envs, self.env.action_dim), float("nan"), device=self.env.device)

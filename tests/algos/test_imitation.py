@@ -199,3 +199,23 @@ def test_the_trainer_imitates_alone_while_pretraining_then_beside_imagination(tm
 def test_imitation_settings_out_of_range_are_refused_by_name(override, message):
     with pytest.raises(ConfigError, match=message):
         load_config(DreamerTrainConfig, "mad-dreamer/tiny", [override])
+
+
+def test_a_warm_start_stops_labelling_and_imitating_at_until(tmp_path):
+    steps = {"collected": 0}
+    env = _env(n=2)
+    labels = PlannerLabels(env, ImitationConfig(weight=1.0, until=100), lambda: steps["collected"])
+    obs = {**env.reset(), "is_first": torch.ones(2, dtype=torch.bool)}
+    assert bool(torch.isfinite(labels(obs)).all())
+    steps["collected"] = 100
+    assert bool(torch.isnan(labels(obs)).all())
+    overrides = ["env_steps=320", "prefill=160", "replay_ratio=8", "eval_every=100000", "imitation.weight=1",
+                 "imitation.until=240"]  # fmt: skip
+    trainer = DreamerTrainer(load_config(DreamerTrainConfig, "mad-dreamer/tiny", overrides), tmp_path / "run")
+    trainer.train(progress=False)
+    replay = trainer.replay  # (not wrapped: each env's entries from slot 0 in collection order)
+    collected_after = (320 - 240) // trainer.env.n_envs  # vector steps after until: each env's last entries
+    for env_id, count in enumerate(replay.count.tolist()):
+        stored = replay.data[EXPERT_KEY][env_id, :count]
+        assert bool(torch.isfinite(stored[1:4]).all()) and bool(torch.isnan(stored[-collected_after:]).all())
+    assert trainer.updates > 0 and "agent/imitation_loss" not in trainer.update()
