@@ -261,6 +261,22 @@ ROWS = [  # folder, note shown beside it (the README's order)
         "mode; sampled",
     ),
     ("mad-dreamer-cpu-arrival30-survival15-s1", "the same, seed 1; `best.pt` (275 k); latent mode; sampled"),
+    (
+        "mad-dreamer-cpu-arrival30-imitation1-s0",
+        "the bonus with imitation of the privileged planner (`imitation.weight=1 imitation.every=2`), seed 0; "
+        "`best.pt` (175 k); latent mode; sampled",
+    ),
+    ("mad-dreamer-cpu-arrival30-imitation10-s0", "the same at weight 10; `best.pt` (175 k); latent mode; sampled"),
+    (
+        "mad-dreamer-cpu-arrival30-imitation100-s0",
+        "the same at weight 100, stopped at 197 k env steps; `best.pt` (75 k); latent mode; sampled",
+    ),
+    (
+        "mad-dreamer-cpu-arrival30-warmstart10-s0",
+        "the same at weight 10 as a warm start (`imitation.until=100000`), seed 0; `best.pt` (250 k); latent mode; "
+        "sampled",
+    ),
+    ("mad-dreamer-cpu-arrival30-warmstart10-s1", "the same, seed 1; `best.pt` (175 k); latent mode; sampled"),
 ]
 OUTCOMES = ("success_rate", "collision_rate", "out_of_arena_rate", "time_out_rate")
 
