@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pytest
 
+from mad.algos.imitation import ImitationConfig
 from mad.algos.registry import ALGORITHMS
 from mad.config import ConfigError, check_bool, load_config
 from mad.envs.curriculum import CurriculumConfig
@@ -34,9 +35,11 @@ def test_check_bool_refuses_look_alikes_and_names_the_field(value):
 
 @pytest.mark.parametrize("algo", ["mad-dreamer", "dreamer", "ppo", "shac", "mad-ppo", "mad-shac"])
 def test_paper_presets_keep_the_papers_reward_and_no_curriculum(algo):
-    """The departures the ``cpu`` presets adopt (exit, progress, arrival and proximity terms, the curriculum and its
-    validation gate) are options: every ``paper`` preset trains on eq. (3)'s weights alone, on the configured task."""
+    """The departures the ``cpu`` presets adopt or offer (exit, progress, arrival and proximity terms, the curriculum
+    and its validation gate, imitation of the planner) are options: every ``paper`` preset trains on eq. (3)'s
+    weights alone, on the configured task, without a teacher."""
     cfg = load_config(ALGORITHMS[algo].config, f"{algo}/paper", [])
     assert cfg.env.reward == RewardConfig(), cfg.env.reward
     assert RewardConfig().exit == RewardConfig().progress == RewardConfig().arrival == RewardConfig().proximity == 0
     assert cfg.env.curriculum == CurriculumConfig() and not cfg.env.curriculum.enabled
+    assert not getattr(cfg, "imitation", ImitationConfig()).enabled  # (the Dreamers': no planner teaches them)

@@ -59,7 +59,7 @@ class PlannerLabels:
     start, also those between its calls."""
 
     def __init__(self, env: NavigationEnv, cfg: ImitationConfig, env_steps: Callable[[], int] = lambda: 0):
-        self.env, self.cfg, self.every, self.env_steps = env, cfg, cfg.every, env_steps
+        self.env, self.cfg, self.env_steps = env, cfg, env_steps
         self.planner = PrivilegedPolicy(env, cfg.planner)
         self.calls = 0
         self.pending_first = torch.zeros(env.n_envs, dtype=torch.bool, device=env.device)
@@ -67,7 +67,7 @@ class PlannerLabels:
     @torch.no_grad()
     def __call__(self, obs: dict[str, Tensor]) -> Tensor:
         self.pending_first |= obs["is_first"]
-        due = self.calls % self.every == 0 and self.cfg.active(self.env_steps())
+        due = self.calls % self.cfg.every == 0 and self.cfg.active(self.env_steps())
         self.calls += 1
         if not due:
             return torch.full((self.env.n_envs, self.env.action_dim), float("nan"), device=self.env.device)
